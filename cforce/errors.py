@@ -1,0 +1,51 @@
+"""The package's own exception type and the one-line failure path every CLI shares."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from typing import Callable
+
+
+class CforceError(Exception):
+  """A user-facing failure: bad input file, bad config, bad checkpoint.
+
+  The message is one line that names the file (or field) and the problem. CLIs turn it into that line
+  on stderr and exit status 2, never a traceback.
+  """
+
+  exit_code = 2
+
+
+class RecordingError(CforceError):
+  """A recording folder that is missing, unreadable or inconsistent."""
+
+  def __init__(self, path, problem: str):
+    self.path = str(path)
+    self.problem = problem
+    super().__init__(f"{self.path}: {problem}")
+
+
+class ConfigError(CforceError):
+  """An unknown or invalid configuration field."""
+
+
+class CheckpointError(CforceError):
+  """A checkpoint that is missing or belongs to another model."""
+
+
+def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
+  """Wraps a CLI entry point: CforceError becomes one line on stderr and exit code 2."""
+
+  @functools.wraps(fn)
+  def wrapper(*args, **kwargs) -> int:
+    try:
+      return int(fn(*args, **kwargs) or 0)
+    except CforceError as e:
+      print(f"cforce: error: {e}", file=sys.stderr)
+      return e.exit_code
+    except KeyboardInterrupt:
+      print("cforce: interrupted", file=sys.stderr)
+      return 130
+
+  return wrapper
