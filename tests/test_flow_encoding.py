@@ -80,3 +80,19 @@ def test_resize_matches_opencv_bilinear_upsampling():
   ours = np.asarray(fe.resize(small, (36, 32)))
   ref = cv2.resize(small, (32, 36), interpolation=cv2.INTER_LINEAR) * np.array([2.0, 3.0], np.float32)
   np.testing.assert_allclose(ours, ref, atol=1e-4)
+
+
+def test_crop_resize_matches_opencv_on_an_integer_window():
+  rng = np.random.default_rng(4)
+  field = cv2.GaussianBlur(rng.normal(0, 3, size=(30, 40, 2)).astype(np.float32), (0, 0), 2)
+  top, left, height, width = 6, 10, 12, 16
+  ours = np.asarray(fe.crop_resize(field, (top, left, height, width), (24, 24)))
+  window = field[top:top + height, left:left + width]
+  ref = cv2.resize(window, (24, 24), interpolation=cv2.INTER_LINEAR) * np.array([24 / 16, 24 / 12],
+                                                                                np.float32)
+  # Inside the window the samples agree; at its edge OpenCV clamps to the window while the crop
+  # reads the neighbouring pixels outside it.
+  np.testing.assert_allclose(ours[2:-2, 2:-2], ref[2:-2, 2:-2], atol=1e-4)
+  # The whole field as the window is a plain resize.
+  np.testing.assert_allclose(np.asarray(fe.crop_resize(field, (0, 0, 30, 40), (15, 20))),
+                             np.asarray(fe.resize(field, (15, 20))), atol=1e-5)

@@ -75,6 +75,32 @@ def resize(flow: jax.Array, size: tuple[int, int], method: str = "linear",
   return scale_vectors(out, w / in_w, h / in_h)
 
 
+def crop_resize(flow: jax.Array, box: tuple[float, float, float, float], size: tuple[int, int],
+                method: str = "linear", antialias: bool = True) -> jax.Array:
+  """Resamples the window `box` of a flow field to (h, w), rescaling vectors to the output pixels.
+
+  Args:
+    flow: (..., H, W, 2) float flow in px of the H x W grid.
+    box: (top, left, height, width) of the window in px of the H x W grid, pixel edges (the full
+      field is (0, 0, H, W)); fractional values allowed.
+    size: (h, w) output size.
+    method, antialias: as `jax.image.scale_and_translate`.
+
+  Returns:
+    (..., h, w, 2) float32 flow in px of the output grid: x scaled by w/width, y by h/height.
+  """
+  top, left, height, width = (float(v) for v in box)
+  h, w = size
+  flow = jnp.asarray(flow, jnp.float32)
+  sy, sx = h / height, w / width
+  out = jax.image.scale_and_translate(
+      flow, flow.shape[:-3] + (h, w, 2), spatial_dims=(flow.ndim - 3, flow.ndim - 2),
+      scale=jnp.asarray([sy, sx], jnp.float32),
+      translation=jnp.asarray([-top * sy, -left * sx], jnp.float32), method=method,
+      antialias=antialias)
+  return scale_vectors(out, sx, sy)
+
+
 def stack(flow: jax.Array, num_steps: int, pad: Literal["zero", "edge"] = "zero") -> jax.Array:
   """Stacks each step with the num_steps-1 steps before it along channels (causal).
 
