@@ -1,0 +1,212 @@
+"""Splits, cross-validation folds and padded batches of whole sequences.
+
+Examples are the per-sequence dicts of `cforce.data.dataset.read_all` (keys `shape`, `flow`, `angle`,
+`force`, `frame_times`, `length`, `amplitude_mm`, `frequency_hz`, `tissue_angle_deg`, `name`). A split
+is three tuples of indices into that list. Everything here is deterministic from the seed.
+
+Splits:
+- `paper` (§II): the `each` longest and the `each` shortest sequences are the test set (4 + 4 in the
+  paper, ~15 % of the frames); ties broken by name.
+- `kfold`: stratified folds — every fold gets one sequence of each length range, and within that the
+  amplitude, frequency and tissue angle are balanced greedily (see `kfold_assignment`).
+- The validation set is drawn from the training sequences, stratified by length (one sequence from each
+  of `n_val` consecutive length ranges).
+
+Batches pad every sequence to the batch's longest one rounded up to `pad_multiple` steps (fewer distinct
+shapes → fewer recompiles) and pad the batch itself to `batch_size` rows with empty sequences, so a jit
+step sees a handful of shapes per run. `mask` (B, T) bool marks the real steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterator, Mapping, Sequence
+
+import numpy as np
+
+from cforce.errors import ConfigError
+
+STRATA_KEYS = ('amplitude_mm', 'frequency_hz', 'tissue_angle_deg')
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+  """Indices into the example list (each sorted ascending)."""
+  train: tuple[int, ...]
+  val: tuple[int, ...]
+  test: tuple[int, ...]
+
+  def get(self, name: str) -> tuple[int, ...]:
+    if name not in ('train', 'val', 'test'):
+      raise ConfigError(f'split {name!r} is not one of train, val, test')
+    return getattr(self, name)
+
+
+def _lengths(examples: Sequence[Mapping]) -> np.ndarray:
+  return np.array([int(e['length']) for e in examples])
+
+
+def _names(examples: Sequence[Mapping]) -> list[str]:
+  return [e['name'].decode() if isinstance(e['name'], bytes) else str(e['name']) for e in examples]
+
+
+def paper_test_indices(lengths: Sequence[int], names: Sequence[str], each: int = 4) -> list[int]:
+  """The `each` longest and `each` shortest sequences (ties by name), as sorted indices."""
+  n = len(lengths)
+  if n < 2 * each + 2:
+    raise ConfigError(f'data.split=paper needs at least {2 * each + 2} sequences, the dataset has {n}')
+  order = sorted(range(n), key=lambda i: (lengths[i], names[i]))
+  return sorted(order[:each] + order[-each:])
+
+
+def kfold_assignment(examples: Sequence[Mapping], num_folds: int, seed: int) -> np.ndarray:
+  """(N,) int fold of each sequence, stratified over length, amplitude, frequency and tissue angle.
+
+  The sequences are sorted by length and dealt in consecutive blocks of `num_folds`, one per fold, so
+  every fold gets one sequence from each length range. Within a block the members (in a seeded random
+  order) go greedily to the free fold whose running sum of standardised (amplitude, frequency, tissue
+  angle) stays closest to zero, which keeps those three balanced across folds as well.
+  """
+  n = len(examples)
+  if num_folds < 2 or num_folds > n:
+    raise ConfigError(f'data.num_folds={num_folds} must be in 2..{n} (number of sequences)')
+  rng = np.random.default_rng([seed, 7919])
+  z = np.stack([np.array([float(e[k]) for e in examples]) for k in STRATA_KEYS], 1)
+  z = (z - z.mean(0)) / np.where(z.std(0) > 0, z.std(0), 1.0)
+  lengths, names = _lengths(examples), _names(examples)
+  order = sorted(range(n), key=lambda i: (lengths[i], names[i]))
+  folds = np.empty(n, int)
+  sums = np.zeros((num_folds, z.shape[1]))
+  for start in range(0, n, num_folds):
+    block = [order[start + j] for j in rng.permutation(min(num_folds, n - start))]
+    free = list(rng.permutation(num_folds))  # a short last block must not always fill fold 0 first
+    for i in block:
+      f = min(free, key=lambda f: float(np.sum((sums[f] + z[i]) ** 2)))
+      free.remove(f)
+      folds[i] = f
+      sums[f] += z[i]
+  return folds
+
+
+def validation_indices(train: Sequence[int], lengths: Sequence[int], fraction: float,
+                       seed: int) -> list[int]:
+  """A length-stratified `fraction` of `train` (at least one when fraction > 0 and ≥ 2 sequences)."""
+  train = sorted(train, key=lambda i: (lengths[i], i))
+  if fraction <= 0 or len(train) < 2:
+    return []
+  n_val = min(len(train) - 1, max(1, int(round(fraction * len(train)))))
+  rng = np.random.default_rng([seed, 104729])
+  chunks = np.array_split(np.arange(len(train)), n_val)
+  return sorted(train[int(rng.choice(c))] for c in chunks)
+
+
+def make_split(examples: Sequence[Mapping], data_cfg, seed: int) -> Split:
+  """The train / val / test split named by `data_cfg` (fields split, num_folds, fold, val_fraction,
+  paper_test_each)."""
+  lengths, names = _lengths(examples), _names(examples)
+  if data_cfg.split == 'paper':
+    test = paper_test_indices(lengths, names, int(data_cfg.get('paper_test_each', 4)))
+  elif data_cfg.split == 'kfold':
+    folds = kfold_assignment(examples, int(data_cfg.num_folds), seed)
+    if not 0 <= data_cfg.fold < data_cfg.num_folds:
+      raise ConfigError(f'data.fold={data_cfg.fold} must be in 0..{data_cfg.num_folds - 1}')
+    test = [int(i) for i in np.flatnonzero(folds == data_cfg.fold)]
+  else:
+    raise ConfigError(f"data.split={data_cfg.split!r} is not one of 'paper', 'kfold'")
+  rest = [i for i in range(len(examples)) if i not in set(test)]
+  val = validation_indices(rest, lengths, float(data_cfg.val_fraction), seed)
+  train = [i for i in rest if i not in set(val)]
+  return Split(tuple(train), tuple(val), tuple(sorted(test)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Batches.
+
+
+def pad_length(max_len: int, multiple: int) -> int:
+  """max_len rounded up to a multiple of `multiple` (≥ 1)."""
+  multiple = max(1, int(multiple))
+  return -(-int(max_len) // multiple) * multiple
+
+
+def epoch_batches(indices: Sequence[int], batch_size: int, *, seed: int, epoch: int,
+                  shuffle: bool = True, lengths: Sequence[int] | None = None,
+                  bucket_batches: int = 0) -> list[list[int]]:
+  """Index lists of one epoch's batches, a pure function of (seed, epoch).
+
+  With `lengths` and `bucket_batches` > 0, each run of `bucket_batches` batches is sorted by length
+  before being cut into batches (less padding), then the batch order is shuffled again.
+  """
+  idx = list(indices)
+  if shuffle:
+    rng = np.random.default_rng([seed, epoch])
+    idx = [idx[i] for i in rng.permutation(len(idx))]
+  if lengths is not None and bucket_batches > 0:
+    span = batch_size * bucket_batches
+    idx = [i for s in range(0, len(idx), span)
+           for i in sorted(idx[s:s + span], key=lambda j: lengths[j])]
+  batches = [idx[s:s + batch_size] for s in range(0, len(idx), batch_size)]
+  if shuffle and lengths is not None and bucket_batches > 0:
+    rng = np.random.default_rng([seed, epoch, 1])
+    batches = [batches[i] for i in rng.permutation(len(batches))]
+  return batches
+
+
+def stack_flow(flow: np.ndarray, flow_stack: int) -> np.ndarray:
+  """(T, S, S, 2) uint8 encoded flow → (T, S, S, 2L) with the dataset's encoding's stacking."""
+  from cforce.preprocess import flow_encoding  # pylint: disable=g-import-not-at-top
+  return flow_encoding.stack(flow, flow_stack)
+
+
+def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str], *,
+                    flow_stack: int = 1,
+                    features: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+  """The per-sequence arrays a model reads: modality inputs, `angle` (T,), `force` (T, 2).
+
+  Images stay uint8 (normalised inside the jitted step); flow is stacked over `flow_stack` steps.
+  With `features` ({modality: (T, F) float32}) the cached backbone features replace the images.
+  """
+  out = {'angle': np.asarray(example['angle'], np.float32),
+         'force': np.asarray(example['force'], np.float32)}
+  for m in modalities:
+    if features is not None:
+      out[m] = np.asarray(features[m], np.float32)
+    elif m == 'flow':
+      out[m] = stack_flow(np.asarray(example['flow']), flow_stack)
+    else:
+      out[m] = np.asarray(example[m])
+  return out
+
+
+def collate(items: Sequence[Mapping[str, np.ndarray]], batch_size: int,
+            pad_multiple: int) -> dict[str, np.ndarray]:
+  """Pads per-sequence arrays (leading axis T) into one batch.
+
+  Returns every key of the items as (batch_size, T_pad, ...) zero-padded arrays plus `mask`
+  (batch_size, T_pad) bool; rows past len(items) are empty (mask all False).
+  """
+  if not items or len(items) > batch_size:
+    raise ValueError(f'need 1..{batch_size} sequences, got {len(items)}')
+  t_pad = pad_length(max(len(it['force']) for it in items), pad_multiple)
+  out = {}
+  for key in items[0]:
+    first = items[0][key]
+    arr = np.zeros((batch_size, t_pad) + first.shape[1:], first.dtype)
+    for b, it in enumerate(items):
+      arr[b, :len(it[key])] = it[key]
+    out[key] = arr
+  mask = np.zeros((batch_size, t_pad), bool)
+  for b, it in enumerate(items):
+    mask[b, :len(it['force'])] = True
+  out['mask'] = mask
+  return out
+
+
+def iterate_batches(items: Sequence[Mapping[str, np.ndarray]], batches: Sequence[Sequence[int]],
+                    batch_size: int, pad_multiple: int,
+                    prepare=None) -> Iterator[dict[str, np.ndarray]]:
+  """Yields `collate` of each index list; `prepare(item) -> item` runs per sequence first (e.g. flow
+  stacking), so only one batch's worth of stacked flow is in memory at a time."""
+  for b in batches:
+    seqs = [items[i] if prepare is None else prepare(items[i]) for i in b]
+    yield collate(seqs, batch_size, pad_multiple)
