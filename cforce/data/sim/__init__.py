@@ -1,0 +1,244 @@
+"""Simulated catheter rig: physics (mechanics.py), camera and renderer (render.py), presets.
+
+`simulate_sequence` produces one recording's arrays; `simulate_dataset` writes a folder of
+recordings (cforce.data.recording format) plus `stats.json` with Table-I-style force statistics.
+
+Each sequence is deterministic given its numpy Generator; `simulate_dataset` derives one per
+sequence from the seed (`SeedSequence(seed).spawn`), so equal seeds write byte-identical files.
+
+The background plate of a sequence is the empty scene (no catheter) with the stage at its held
+position, i.e. where the phantom sits for every frame after contact detection; the phantom's rise
+is short (a gap of 0.1–1 mm closed at 1–3 mm/s) and happens at the start of the sequence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+from cforce.data.sim import mechanics
+from cforce.data.sim import presets
+from cforce.data.sim import render
+
+_MAX_TRIES = 50
+_CLEARANCE_MM = 1.1  # the tube's radius plus a margin, for parts other than the tip
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulatedSequence:
+  """One sequence, in the arguments of cforce.data.recording.write_recording."""
+  frames: np.ndarray
+  frame_times: np.ndarray
+  force_log_times: np.ndarray
+  force_log: np.ndarray
+  meta: dict
+  background: np.ndarray
+  truth: dict[str, np.ndarray]
+
+  def as_kwargs(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Trajectory) -> bool:
+  """Rejects set-ups the point-contact model cannot represent or the camera would not see.
+
+  The shaft and the first links must clear the phantom (only the tip touches it), and the tip must
+  stay well inside the image.
+  """
+  seq = draw.mech
+  phi = math.radians(seq.tissue_angle_deg)
+  t = np.array([math.cos(phi), math.sin(phi)])
+  n = np.array([-math.sin(phi), math.cos(phi)])
+  idx = np.round(draw.frame_times / 1e-3).astype(int)
+  s_px = draw.mm_per_px
+  for i in idx:
+    pts = mechanics.chain(cath, seq, traj.q[i])
+    # Points along the chain up to 3 mm short of the tip.
+    samples = []
+    for a, b in zip(pts[:-2], pts[1:-1]):
+      u = np.linspace(0, 1, 8)[:, None]
+      samples.append(a + u * (b - a))
+    j3, tip = pts[-2], pts[-1]
+    u = np.linspace(0, 1, 8)[:, None]
+    samples.append(j3 + u * (tip - 3.0 * (tip - j3) / np.linalg.norm(tip - j3) - j3))
+    p = np.concatenate(samples) - (traj.surface_origin + np.array([0.0, traj.stage_mm[i]]))
+    along = p @ t
+    height = p @ n
+    on_slab = along > -draw.slab_left_mm - _CLEARANCE_MM
+    if np.any(on_slab & (height < _CLEARANCE_MM)):
+      return False
+    tip_px = render.to_px(tip, s_px)
+    if not (40 <= tip_px[0] <= render.WIDTH - 40 and 40 <= tip_px[1] <= render.HEIGHT - 40):
+      return False
+  return True
+
+
+def simulate_sequence(rng: np.random.Generator, num_frames: int,
+                      cath: mechanics.Catheter = mechanics.Catheter()) -> SimulatedSequence:
+  """Simulates and renders one sequence.
+
+  Args:
+    rng: the sequence's generator (consumed).
+    num_frames: T, frames at 10 Hz.
+    cath: catheter constants.
+
+  Returns:
+    Frames (T, 480, 640, 3) uint8 RGB, frame times, the 100 Hz force log (Fx, Fz) N of the tip on
+    the phantom in the phantom frame (see mechanics), metadata, background plate and ground truth.
+  """
+  for _ in range(_MAX_TRIES):
+    draw = presets.draw_sequence(rng, num_frames)
+    seq = draw.mech
+    n_log = int(math.floor(seq.duration_s * mechanics.LOG_RATE_HZ + 1e-9)) + 1
+    noise = rng.normal(0.0, seq.noise_n, (n_log, 2))
+    traj = mechanics.simulate_mechanics(cath, seq, noise)
+    if _valid(cath, draw, traj):
+      break
+  else:
+    raise RuntimeError(f"no valid rig set-up in {_MAX_TRIES} draws")
+
+  s_px = draw.mm_per_px
+  pad = int(math.ceil(4.0 + traj.held_stage_mm / s_px)) + 20
+  scene = render.Scene(
+      mm_per_px=s_px,
+      backdrop=render.make_backdrop(rng, s_px),
+      **dict(zip(("stage_rgb", "stage_alpha"), render.make_stage_layer(
+          rng, s_px, traj.surface_origin, seq.tissue_angle_deg, draw.slab_left_mm, pad))),
+      **dict(zip(("sheath_rgb", "sheath_alpha"), render.make_sheath_layer(s_px, seq.exit_xy, seq.shaft_angle_deg))),
+      gain=rng.uniform(0.97, 1.03),
+      drift_amp=rng.uniform(0.005, 0.015),
+      drift_hz=rng.uniform(0.03, 0.2),
+      drift_phase=rng.uniform(0, 2 * math.pi),
+  )
+
+  T = num_frames
+  frames = np.empty((T, render.HEIGHT, render.WIDTH, 3), np.uint8)
+  mask = np.empty((T, render.HEIGHT, render.WIDTH), bool)
+  electrode = np.empty((T, render.HEIGHT, render.WIDTH), bool)
+  tip_axis = np.empty(T, np.float32)
+  tip_xy = np.empty((T, 2), np.float32)
+  contact = np.empty(T, bool)
+  idx = np.round(draw.frame_times / 1e-3).astype(int)
+  empty_cache: dict[float, np.ndarray] = {}
+  for k, i in enumerate(idx):
+    joints = mechanics.chain(cath, seq, traj.q[i])
+    stage = float(traj.stage_mm[i])
+    if stage not in empty_cache:
+      empty_cache.clear()
+      empty_cache[stage] = render.compose_empty(scene, stage)
+    cimg = render.render_catheter(joints, seq.shaft_angle_deg, s_px)
+    frames[k], mask[k], electrode[k] = render.render_frame(scene, empty_cache[stage], cimg,
+                                                           float(draw.frame_times[k]), rng)
+    d = joints[5] - joints[4]
+    tip_axis[k] = render.axis_deg(math.atan2(d[1], d[0]))
+    tip_xy[k] = render.to_px(joints[5], s_px)
+    contact[k] = traj.contact[i]
+  tip_angle = np.array([render.fold_deg(a - seq.tissue_angle_deg) for a in tip_axis], np.float32)
+  background = render.render_plate(scene, render.compose_empty(scene, traj.held_stage_mm), rng)
+
+  meta = {
+      "tissue_angle_deg": float(seq.tissue_angle_deg),
+      "amplitude_mm": float(seq.amplitude_mm),
+      "frequency_hz": float(seq.frequency_hz),
+      "mm_per_px": float(s_px),
+      "knob_offset_mm": float(seq.knob_offset_mm),
+      "stage_speed_mm_s": float(seq.stage_speed_mm_s),
+      "stage_held_mm": float(traj.held_stage_mm),
+      "contact_detect_time_s": None if math.isnan(traj.detect_time_s) else float(traj.detect_time_s),
+      "friction_static": float(seq.mu_s),
+      "friction_kinetic": float(seq.mu_k),
+      "force_frame": ("force of the tip on the phantom in the phantom frame: Z = surface normal out of "
+                      "the tissue towards the catheter (pressing gives Fz < 0), X = surface tangent "
+                      "towards increasing image x"),
+      "background": "empty scene with the stage at its held position",
+      "source": "cforce.data.sim",
+  }
+  truth = {
+      "mask": mask,
+      "electrode_mask": electrode,
+      "tip_angle_deg": tip_angle,
+      "tip_axis_deg": tip_axis,
+      "tip_xy_px": tip_xy,
+      "contact": contact,
+  }
+  return SimulatedSequence(frames=frames, frame_times=draw.frame_times,
+                           force_log_times=traj.log_t, force_log=traj.log_force, meta=meta,
+                           background=background, truth=truth)
+
+
+def force_stats(forces: np.ndarray) -> dict[str, dict[str, float]]:
+  """Table-I statistics of (N, 2) forces: {'X'|'Z': {'mean','std','min','max'}} in N."""
+  forces = np.asarray(forces, np.float64)
+  return {axis: {"mean": float(forces[:, k].mean()), "std": float(forces[:, k].std()),
+                 "min": float(forces[:, k].min()), "max": float(forces[:, k].max())}
+          for k, axis in enumerate(("X", "Z"))}
+
+
+TABLE_I = {"X": {"mean": 0.0203, "std": 0.0676, "min": -0.1918, "max": 0.1662},
+           "Z": {"mean": -0.1094, "std": 0.0468, "min": -0.2488, "max": 0.0076}}
+
+
+def format_stats(stats: dict, num_frames: int, num_sequences: int) -> str:
+  """The statistics as a table beside Table I of the paper."""
+  lines = [f"force statistics over {num_frames} frames in {num_sequences} sequences "
+           "(frame-synchronised, N; paper's Table I in brackets)",
+           f"{'':4}{'mean':>18}{'std':>18}{'min':>18}{'max':>18}"]
+  for axis in ("X", "Z"):
+    cells = "".join(f"{stats[axis][k]:>+9.4f} [{TABLE_I[axis][k]:+.4f}]" for k in ("mean", "std", "min", "max"))
+    lines.append(f"{axis:4}{cells}")
+  return "\n".join(lines)
+
+
+def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "small",
+                     progress: bool = True) -> dict:
+  """Simulates a dataset of recordings into `out` and writes `out/stats.json`.
+
+  Args:
+    out: destination folder (created); sequences go to out/seq_0000, out/seq_0001, ...
+    num_sequences: number of sequences, or None for the preset's default.
+    seed: dataset seed.
+    preset: 'paper' (≈3848 frames over sequences of 20–250 frames) or 'small' (20–40 frames each).
+    progress: show a progress bar over sequences.
+
+  Returns:
+    The statistics dict written to stats.json (Table-I statistics over frame-synchronised forces,
+    plus counts).
+  """
+  from cforce.data import recording  # the format module; imported here to keep sim importable alone
+
+  if preset not in presets.PRESETS:
+    raise ValueError(f"unknown preset {preset!r}; choose from {sorted(presets.PRESETS)}")
+  p = presets.PRESETS[preset]
+  n = p.num_sequences if num_sequences is None else int(num_sequences)
+  if n < 1:
+    raise ValueError("num_sequences must be at least 1")
+  out = pathlib.Path(out)
+  out.mkdir(parents=True, exist_ok=True)
+  root, *children = np.random.SeedSequence(seed).spawn(n + 1)
+  lengths = p.lengths(np.random.default_rng(root), n)
+  iterator = range(n)
+  if progress:
+    import tqdm
+    iterator = tqdm.tqdm(iterator, desc=f"simulating ({preset})", unit="seq")
+  forces = []
+  for k in iterator:
+    sim = simulate_sequence(np.random.default_rng(children[k]), int(lengths[k]))
+    recording.write_recording(out / f"seq_{k:04d}", **sim.as_kwargs())
+    # Recording.force without re-reading the frames: the log as written (7 decimals), interpolated.
+    log = np.round(np.asarray(sim.force_log, np.float64), 7)
+    forces.append(np.stack([np.interp(sim.frame_times, sim.force_log_times, log[:, j])
+                            for j in range(2)], axis=-1).astype(np.float32))
+  allf = np.concatenate(forces)
+  stats = {**force_stats(allf), "num_frames": int(allf.shape[0]), "num_sequences": n,
+           "preset": preset, "seed": int(seed), "table_i": TABLE_I}
+  fd, tmp = tempfile.mkstemp(prefix=".stats.", suffix=".json", dir=out)
+  with os.fdopen(fd, "w") as f:
+    f.write(json.dumps(stats, indent=2, sort_keys=True) + "\n")
+  os.replace(tmp, out / "stats.json")
+  return stats

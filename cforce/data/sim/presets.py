@@ -1,0 +1,118 @@
+"""Dataset presets and the distribution every sequence's random draws come from."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from cforce.data.sim import mechanics
+from cforce.data.sim import render
+
+FREQUENCIES_HZ = (0.02, 0.05, 0.1, 0.15, 0.2, 0.25)
+MAX_STROKE_MM = 12.5
+TISSUE_ANGLE_RANGE_DEG = (-37.0, -10.0)
+FRAME_PERIOD_S = 0.1
+FRAME_JITTER_S = 0.0015  # STD of the camera timestamp jitter
+PAPER_FRAMES = 3848
+PAPER_SEQUENCES = 28
+PAPER_LENGTHS = (20, 250)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+  """A dataset size.
+
+  Attributes:
+    name: 'paper' or 'small'.
+    num_sequences: default number of sequences.
+    min_frames, max_frames: sequence length range.
+  """
+  name: str
+  num_sequences: int
+  min_frames: int
+  max_frames: int
+
+  def lengths(self, rng: np.random.Generator, num_sequences: int) -> np.ndarray:
+    """Frames per sequence, (num_sequences,) int.
+
+    'paper' spreads lengths evenly over 20–250 (both ends included) and tops up the middle ones so
+    the default 28 sequences hold 3848 frames as in the paper; the order is shuffled. 'small' draws
+    lengths uniformly.
+    """
+    if self.name != "paper":
+      return rng.integers(self.min_frames, self.max_frames + 1, num_sequences)
+    n = num_sequences
+    lengths = np.rint(np.linspace(self.min_frames, self.max_frames, n)).astype(int)
+    target = int(round(PAPER_FRAMES * n / PAPER_SEQUENCES))
+    inner = np.arange(1, n - 1) if n > 2 else np.arange(n)
+    deficit = target - int(lengths.sum())
+    if inner.size:
+      lengths[inner] += deficit // inner.size
+      lengths[inner[: deficit % inner.size]] += 1
+    lengths = np.clip(lengths, self.min_frames, self.max_frames)
+    return rng.permutation(lengths)
+
+
+PRESETS = {
+    "paper": Preset("paper", PAPER_SEQUENCES, *PAPER_LENGTHS),
+    "small": Preset("small", 8, 20, 40),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Draw:
+  """One sequence's random draws.
+
+  Attributes:
+    mech: the mechanics draws.
+    mm_per_px: camera scale.
+    frame_times: (T,) float64 s.
+    slab_left_mm: phantom slab extent up-slope of the landing point.
+  """
+  mech: mechanics.Sequence
+  mm_per_px: float
+  frame_times: np.ndarray
+  slab_left_mm: float
+
+
+def draw_sequence(rng: np.random.Generator, num_frames: int) -> Draw:
+  """Draws one sequence: rig set-up, actuation, tissue, stage, sensor and camera timing."""
+  mm_per_px = rng.uniform(0.085, 0.095)
+  width_mm = render.WIDTH * mm_per_px
+  t0 = rng.uniform(0.02, 0.08)
+  jitter = np.clip(rng.normal(0.0, FRAME_JITTER_S, num_frames), -3 * FRAME_JITTER_S, 3 * FRAME_JITTER_S)
+  frame_times = t0 + FRAME_PERIOD_S * np.arange(num_frames) + jitter
+  duration = float(frame_times[-1]) + 0.05
+  amplitude = rng.uniform(0.0, MAX_STROKE_MM)
+  mu_s = rng.uniform(0.9, 1.3)
+  mech = mechanics.Sequence(
+      duration_s=duration,
+      exit_xy=(width_mm - rng.uniform(5.0, 8.0), -rng.uniform(6.0, 10.0)),
+      shaft_angle_deg=rng.uniform(195.0, 212.0),
+      shaft_mm=rng.uniform(2.0, 4.0),
+      tissue_angle_deg=rng.uniform(*TISSUE_ANGLE_RANGE_DEG),
+      amplitude_mm=amplitude,
+      frequency_hz=float(rng.choice(FREQUENCIES_HZ)),
+      knob_offset_mm=rng.uniform(0.0, MAX_STROKE_MM - amplitude),
+      insertion_mm=rng.uniform(0.0, 0.4),
+      insertion_hz=rng.uniform(0.02, 0.1),
+      insertion_phase=rng.uniform(0.0, 2 * math.pi),
+      actuator_lag_s=rng.uniform(0.05, 0.15),
+      dead_zone_mm=rng.uniform(0.01, 0.04),
+      backlash_mm=rng.uniform(0.1, 0.4),
+      gap_mm=rng.uniform(0.1, 1.0),
+      stage_speed_mm_s=rng.uniform(1.0, 3.0),
+      stage_latency_s=rng.uniform(0.1, 0.4),
+      contact_along_mm=0.0,
+      k_n=rng.uniform(0.12, 0.2),
+      hc_damping=rng.uniform(0.5, 1.5),
+      k_t=rng.uniform(0.1, 0.2),
+      mu_s=mu_s,
+      mu_k=mu_s * rng.uniform(0.7, 0.9),
+      noise_n=rng.uniform(0.002, 0.003),
+      bias_n=tuple(rng.normal(0.0, 0.001, 2)),
+  )
+  return Draw(mech=mech, mm_per_px=mm_per_px, frame_times=frame_times,
+              slab_left_mm=rng.uniform(4.0, 8.0))

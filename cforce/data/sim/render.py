@@ -1,0 +1,408 @@
+"""Deterministic camera model and renderer of the simulated rig (numpy + OpenCV).
+
+World frame: millimetres, origin at the image's top-left corner, x right, y up; a world point
+(x, y) images at pixel (x / mm_per_px, −y / mm_per_px) (x right, y down, pixel centres at integers).
+
+The scene has four layers, back to front:
+  1. a static backdrop card: light, non-uniform (vignetting, blotches, grain, a faint 5 mm grid);
+  2. the stage layer: the Ecoflex phantom slab (pink, speckled) on its angled adapter and the stage
+     plate, which touch the bottom border; the layer translates upward with the stage;
+  3. the catheter: a dark polymer tube 2 mm (6 Fr) wide with cylindrical shading, a bright metal
+     4 mm × 2 mm tip electrode and 1 mm ring electrodes proximal to it;
+  4. the static sheath, entering from the right border, which hides the catheter inside it.
+Then a slow global illumination drift (gain within ±1.5 %) and Gaussian sensor noise (σ = 2 levels).
+
+Brightness budget, which the preprocessing relies on: every static or stage-layer pixel stays below
+~150 grey levels (< 0.6·255) and the tube stays below ~90 with at least ~50 levels of RGB distance to
+anything behind it, while every fully covered tip-electrode pixel is above ~180. The only bright
+compact structures are therefore the electrodes, and the tip electrode is the largest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+WIDTH, HEIGHT = 640, 480
+TUBE_MM = 2.0
+TIP_ELECTRODE_MM = 4.0
+RING_MM = 1.0
+RINGS_FROM_TIP_MM = ((6.0, 7.0), (9.0, 10.0), (12.0, 13.0))  # 2 mm spacing behind the 4 mm tip
+SHEATH_MM = 2.9
+NOISE_SIGMA = 2.0
+_SUB = 4  # fixed-point bits for OpenCV drawing (1/16 px)
+_TUBE_RGB = np.array([28.0, 32.0, 40.0], np.float32)
+_TUBE_SPEC = 38.0
+_METAL_RGB = np.array([188.0, 188.0, 182.0], np.float32)
+_METAL_SPEC = 58.0
+_SHEATH_RGB = np.array([62.0, 86.0, 118.0], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+  """The static parts of one sequence's scene.
+
+  Attributes:
+    mm_per_px: camera scale.
+    backdrop: (H, W, 3) float32 RGB levels.
+    stage_rgb: (H + pad, W, 3) float32 stage layer (phantom, adapter, plate) at stage 0,
+      premultiplied by stage_alpha.
+    stage_alpha: (H + pad, W) float32 coverage of the stage layer.
+    sheath_rgb / sheath_alpha: (H, W, 3) / (H, W) float32 static sheath layer (premultiplied).
+    gain: base illumination gain; drift_amp, drift_hz, drift_phase: its slow drift.
+  """
+  mm_per_px: float
+  backdrop: np.ndarray
+  stage_rgb: np.ndarray
+  stage_alpha: np.ndarray
+  sheath_rgb: np.ndarray
+  sheath_alpha: np.ndarray
+  gain: float
+  drift_amp: float
+  drift_hz: float
+  drift_phase: float
+
+
+def to_px(xy: np.ndarray, mm_per_px: float) -> np.ndarray:
+  """World mm (…, 2) to image px (…, 2), x right, y down."""
+  xy = np.asarray(xy, np.float64)
+  return np.stack([xy[..., 0], -xy[..., 1]], axis=-1) / mm_per_px
+
+
+def axis_deg(direction_rad: float) -> float:
+  """Orientation of an axis with world direction angle ψ (CCW), folded into (−90, 90] degrees.
+
+  A world direction (cos ψ, sin ψ) images as (dx, dy) = (cos ψ, −sin ψ), whose orientation
+  atan2(−dy, dx) is ψ itself (the shared convention), so only the fold remains.
+  """
+  return fold_deg(math.degrees(direction_rad))
+
+
+def fold_deg(a: float) -> float:
+  """Folds an angle in degrees into (−90, 90]."""
+  a = math.fmod(a, 180.0)
+  if a <= -90.0:
+    a += 180.0
+  elif a > 90.0:
+    a -= 180.0
+  return a
+
+
+def _fixed(px: np.ndarray) -> np.ndarray:
+  return np.round(np.asarray(px) * (1 << _SUB)).astype(np.int32)
+
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
+  """Zero-mean, unit-STD Gaussian-smoothed noise field (float32)."""
+  n = rng.standard_normal(shape, dtype=np.float32)
+  n = cv2.GaussianBlur(n, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+  return (n - n.mean()) / (n.std() + 1e-6)
+
+
+def make_backdrop(rng: np.random.Generator, mm_per_px: float) -> np.ndarray:
+  """A light, textured, non-uniform backdrop card: (H, W, 3) float32, grey ≲ 140."""
+  yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
+  cx, cy = rng.uniform(0.3, 0.7) * WIDTH, rng.uniform(0.3, 0.7) * HEIGHT
+  r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / float(WIDTH * WIDTH)
+  base = np.array([rng.uniform(122, 130), rng.uniform(120, 126), rng.uniform(112, 120)], np.float32)
+  lum = 6.0 - 40.0 * r2  # vignetting: centre brighter than the corners
+  lum += 4.0 * _smooth_noise(rng, (HEIGHT, WIDTH), 40.0)
+  lum += 1.5 * _smooth_noise(rng, (HEIGHT, WIDTH), 1.2)
+  img = base[None, None, :] + lum[..., None]
+  # A faint 5 mm grid printed on the card, slightly rotated.
+  grid = np.zeros((HEIGHT, WIDTH), np.uint8)
+  pitch = 5.0 / mm_per_px
+  ang = math.radians(rng.uniform(-3, 3))
+  ox, oy = rng.uniform(0, pitch, 2)
+  c, s = math.cos(ang), math.sin(ang)
+  span = 2 * max(WIDTH, HEIGHT)
+  for k in range(-int(span / pitch), int(span / pitch) + 1):
+    off = k * pitch
+    for (ux, uy), (vx, vy) in (((c, s), (-s, c)), ((-s, c), (c, s))):
+      px0 = WIDTH / 2 + ox + off * vx - span * ux
+      py0 = HEIGHT / 2 + oy + off * vy - span * uy
+      px1 = WIDTH / 2 + ox + off * vx + span * ux
+      py1 = HEIGHT / 2 + oy + off * vy + span * uy
+      cv2.line(grid, tuple(_fixed([px0, py0])), tuple(_fixed([px1, py1])), 255, 1, cv2.LINE_AA, _SUB)
+  img -= (9.0 * grid.astype(np.float32) / 255.0)[..., None] * np.array([1.0, 1.1, 0.8], np.float32)
+  return img.astype(np.float32)
+
+
+def make_stage_layer(rng: np.random.Generator, mm_per_px: float, surface_origin: np.ndarray,
+                     tissue_angle_deg: float, left_mm: float, pad: int) -> tuple[np.ndarray, np.ndarray]:
+  """The phantom slab, its adapter and the stage plate at stage 0.
+
+  Args:
+    surface_origin: (2,) world point on the phantom's surface line (the tip's landing area).
+    tissue_angle_deg: surface orientation φ.
+    left_mm: how far the slab extends from surface_origin towards −X (up-left); it runs off the
+      image towards +X.
+    pad: extra rows below the image so the layer can rise without uncovering a gap.
+
+  Returns:
+    (rgb premultiplied (H+pad, W, 3), alpha (H+pad, W)) float32.
+  """
+  h = HEIGHT + pad
+  phi = math.radians(tissue_angle_deg)
+  t = np.array([math.cos(phi), math.sin(phi)])
+  n = np.array([-math.sin(phi), math.cos(phi)])
+  o = np.asarray(surface_origin, np.float64)
+  far = 3.0 * WIDTH * mm_per_px
+  thick = 5.0
+  bottom_y = -(h + 5) * mm_per_px
+  a = o - left_mm * t
+  b = o + far * t
+  slab = np.array([a, b, b - thick * n, a - thick * n])
+  # The adapter is a wedge under the slab down to the stage plate (below the image).
+  adapter = np.array([a - thick * n, b - thick * n, [b[0], bottom_y], [a[0] - 2.0, bottom_y]])
+  plate_top = -(HEIGHT - rng.uniform(10, 25)) * mm_per_px
+  plate = np.array([[-5.0, plate_top], [far, plate_top], [far, bottom_y], [-5.0, bottom_y]])
+
+  rgb = np.zeros((h, WIDTH, 3), np.float32)
+  alpha = np.zeros((h, WIDTH), np.float32)
+
+  def paint(poly_world, color_field):
+    cov = np.zeros((h, WIDTH), np.uint8)
+    cv2.fillPoly(cov, [_fixed(to_px(poly_world, mm_per_px))], 255, cv2.LINE_AA, _SUB)
+    cv = cov.astype(np.float32)[..., None] / 255.0
+    rgb[:] = rgb * (1 - cv) + color_field * cv
+    alpha[:] = alpha * (1 - cv[..., 0]) + cv[..., 0]
+
+  plate_col = np.array([58.0, 58.0, 64.0], np.float32) + 3.0 * _smooth_noise(rng, (h, WIDTH), 1.0)[..., None]
+  paint(plate, plate_col)
+  adapter_col = (np.array([92.0, 94.0, 100.0], np.float32)
+                 + (4.0 * _smooth_noise(rng, (h, WIDTH), 8.0) + 2.0 * _smooth_noise(rng, (h, WIDTH), 1.0))[..., None])
+  paint(adapter, adapter_col)
+  speck = 5.0 * _smooth_noise(rng, (h, WIDTH), 1.0) + 4.0 * _smooth_noise(rng, (h, WIDTH), 12.0)
+  phantom_col = np.array([178.0, 100.0, 108.0], np.float32) + speck[..., None] * np.array([1.0, 0.8, 0.8], np.float32)
+  paint(slab, phantom_col)
+  return rgb, alpha
+
+
+def make_sheath_layer(mm_per_px: float, exit_xy, shaft_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+  """The static sheath from beyond the right border to its exit point: (rgb premult., alpha)."""
+  a = math.radians(shaft_angle_deg)
+  d = np.array([math.cos(a), math.sin(a)])
+  nrm = np.array([-d[1], d[0]])
+  e = np.asarray(exit_xy, np.float64)
+  back = e - 2.0 * WIDTH * mm_per_px * d
+  half = SHEATH_MM / 2
+  poly = np.array([e + half * nrm, e - half * nrm, back - half * nrm, back + half * nrm])
+  cov = np.zeros((HEIGHT, WIDTH), np.uint8)
+  cv2.fillPoly(cov, [_fixed(to_px(poly, mm_per_px))], 255, cv2.LINE_AA, _SUB)
+  alpha = cov.astype(np.float32) / 255.0
+  # Cylindrical shading across the sheath.
+  yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float64)
+  ep = to_px(e, mm_per_px)
+  npx = np.array([nrm[0], -nrm[1]])
+  v = ((xx - ep[0]) * npx[0] + (yy - ep[1]) * npx[1]) * mm_per_px / half
+  shade = np.sqrt(np.clip(1.0 - v * v, 0.0, 1.0)).astype(np.float32)
+  rgb = (_SHEATH_RGB * (0.6 + 0.4 * shade[..., None]) + 14.0 * shade[..., None] ** 6) * alpha[..., None]
+  return rgb.astype(np.float32), alpha
+
+
+def centerline(points: np.ndarray, blends: tuple[tuple[float, float], ...], step_mm: float = 0.05) -> np.ndarray:
+  """A C¹ centreline through a polyline, each inner corner replaced by a quadratic Bézier blend.
+
+  Args:
+    points: (K, 2) world polyline.
+    blends: for each inner corner k = 1..K−2, (τ_in, τ_out) tangent lengths in mm of the blend
+      (clipped to the neighbouring segments); (0, 0) keeps the corner.
+    step_mm: sampling step.
+
+  Returns:
+    (M, 2) world points from points[0] to points[-1]; the parts of the segments outside the
+    blends are exactly the polyline's.
+  """
+  pts = np.asarray(points, np.float64)
+  out = [pts[0]]
+  start = pts[0]
+  for k in range(1, len(pts) - 1):
+    d_in = pts[k] - pts[k - 1]
+    d_out = pts[k + 1] - pts[k]
+    l_in, l_out = np.linalg.norm(d_in), np.linalg.norm(d_out)
+    tin, tout = blends[k - 1]
+    tin, tout = min(tin, 0.49 * l_in), min(tout, 0.49 * l_out)
+    p0 = pts[k] - tin * d_in / l_in
+    p2 = pts[k] + tout * d_out / l_out
+    out.append(_segment(start, p0, step_mm))
+    if tin > 0 or tout > 0:
+      n = max(2, int(math.ceil((tin + tout) / step_mm)))
+      u = np.linspace(0, 1, n + 1)[1:, None]
+      out.append((1 - u) ** 2 * p0 + 2 * u * (1 - u) * pts[k] + u ** 2 * p2)
+    start = p2
+  out.append(_segment(start, pts[-1], step_mm))
+  return np.concatenate([np.atleast_2d(o) for o in out])
+
+
+def _segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
+  n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
+  u = np.linspace(0, 1, n + 1)[1:, None]
+  return a + u * (b - a)
+
+
+def _arc_slice(curve: np.ndarray, s: np.ndarray, s0: float, s1: float) -> np.ndarray:
+  idx = np.nonzero((s >= s0) & (s <= s1))[0]
+  if idx.size < 2:
+    idx = np.array([max(0, np.searchsorted(s, s0) - 1), min(len(s) - 1, np.searchsorted(s, s1))])
+  return curve[idx]
+
+
+def _band_polygon(sub: np.ndarray, half_w: float) -> np.ndarray:
+  """Polygon of a band of half-width half_w around a short curve piece (world)."""
+  tang = np.gradient(sub, axis=0)
+  tang /= np.linalg.norm(tang, axis=1, keepdims=True) + 1e-12
+  nrm = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+  return np.concatenate([sub + half_w * nrm, (sub - half_w * nrm)[::-1]])
+
+
+@dataclasses.dataclass(frozen=True)
+class CatheterImage:
+  """The catheter layer of one frame within a region of interest.
+
+  Attributes:
+    box: (x0, y0, x1, y1) pixel bounds of the ROI in the image.
+    rgb: (h, w, 3) float32 colour (not premultiplied); alpha: (h, w) float32 coverage.
+    electrode: (h, w) float32 tip-electrode coverage.
+  """
+  box: tuple[int, int, int, int]
+  rgb: np.ndarray
+  alpha: np.ndarray
+  electrode: np.ndarray
+
+
+def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float) -> CatheterImage:
+  """Renders the catheter from its joint chain.
+
+  Args:
+    joints: (6, 2) world mm from mechanics.chain: sheath exit, section base, J1, J2, J3, tip end.
+    shaft_angle_deg: sheath axis orientation (the tube starts inside the sheath along it).
+    mm_per_px: camera scale.
+  """
+  a = math.radians(shaft_angle_deg)
+  d = np.array([math.cos(a), math.sin(a)])
+  tip = joints[5]
+  tip_dir = (joints[5] - joints[4]) / np.linalg.norm(joints[5] - joints[4])
+  start = joints[0] - 6.0 * d  # hidden inside the sheath
+  # The wire's bending is spread over the flexible parts next to each joint; the tip electrode
+  # (last 4 mm) stays straight, hence the short distal tangent at J3.
+  poly = np.array([start, joints[1], joints[2], joints[3], joints[4], tip])
+  curve = centerline(poly, ((0.0, 0.0), (1.5, 2.5), (3.0, 3.0), (3.0, 0.45)))
+  seglen = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+  s = np.concatenate([[0.0], np.cumsum(seglen)])
+  s_from_tip = s[-1] - s
+
+  px = to_px(curve, mm_per_px)
+  r_px = 0.5 * TUBE_MM / mm_per_px
+  margin = int(math.ceil(r_px)) + 4
+  x0 = max(0, int(math.floor(px[:, 0].min())) - margin)
+  x1 = min(WIDTH, int(math.ceil(px[:, 0].max())) + margin + 1)
+  y0 = max(0, int(math.floor(px[:, 1].min())) - margin)
+  y1 = min(HEIGHT, int(math.ceil(px[:, 1].max())) + margin + 1)
+  h, w = max(1, y1 - y0), max(1, x1 - x0)
+  shift = np.array([x0, y0], np.float64)
+
+  def fill(poly_world):
+    cov = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(cov, [_fixed(to_px(poly_world, mm_per_px) - shift)], 255, cv2.LINE_AA, _SUB)
+    return cov
+
+  # Tube: a thick antialiased polyline ending inside the tip electrode (its cap is hidden there).
+  tube_pts = curve[s_from_tip >= 2.6]
+  tube = np.zeros((h, w), np.uint8)
+  thick = max(1, int(round(TUBE_MM / mm_per_px)))
+  cv2.polylines(tube, [_fixed(to_px(tube_pts, mm_per_px) - shift)], False, 255, thick, cv2.LINE_AA, _SUB)
+  # Tip electrode: 4 mm × 2 mm with slightly rounded distal corners.
+  nrm = np.array([-tip_dir[1], tip_dir[0]])
+  rc = 0.35
+  corner = []
+  for sign in (1.0, -1.0):
+    c0 = tip - rc * tip_dir + sign * (1.0 - rc) * nrm
+    angs = np.linspace(0, math.pi / 2, 5)
+    arc = [c0 + rc * (math.cos(t) * tip_dir + math.sin(t) * sign * nrm) for t in angs]
+    corner.append(arc if sign > 0 else arc[::-1])
+  base = tip - TIP_ELECTRODE_MM * tip_dir
+  electrode_poly = np.array([base + nrm] + corner[0][::-1] + corner[1][::-1] + [base - nrm])
+  electrode = fill(electrode_poly)
+  rings = np.zeros((h, w), np.uint8)
+  for r0, r1 in RINGS_FROM_TIP_MM:
+    sub = _arc_slice(curve, s_from_tip, r0, r1)[::-1]
+    band = fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02))
+    rings = np.maximum(rings, np.minimum(band, tube))
+  alpha = np.maximum(tube, electrode).astype(np.float32) / 255.0
+  metal = np.maximum(electrode, rings).astype(np.float32) / 255.0
+
+  # Cylindrical shading from the distance to the silhouette edge.
+  inside = (alpha >= 0.5).astype(np.uint8)
+  dist = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+  off = np.clip((r_px - dist + 0.5) / r_px, 0.0, 1.0)
+  nz = np.sqrt(1.0 - off * off)[..., None]
+  tube_rgb = _TUBE_RGB * (0.55 + 0.45 * nz) + _TUBE_SPEC * nz ** 10
+  metal_rgb = _METAL_RGB + _METAL_SPEC * nz ** 3
+  m = metal[..., None]
+  rgb = tube_rgb * (1 - m) + metal_rgb * m
+  return CatheterImage(box=(x0, y0, x1, y1), rgb=rgb.astype(np.float32), alpha=alpha,
+                       electrode=electrode.astype(np.float32) / 255.0)
+
+
+def stage_view(scene: Scene, stage_mm: float) -> tuple[np.ndarray, np.ndarray]:
+  """The stage layer translated up by the stage rise: (rgb premult. (H,W,3), alpha (H,W))."""
+  m = np.float32([[1, 0, 0], [0, 1, -stage_mm / scene.mm_per_px]])
+  rgb = cv2.warpAffine(scene.stage_rgb, m, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+  alpha = cv2.warpAffine(scene.stage_alpha, m, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+  return rgb, alpha
+
+
+def compose_empty(scene: Scene, stage_mm: float) -> np.ndarray:
+  """The scene without the catheter: (H, W, 3) float32 RGB levels before gain and noise."""
+  srgb, salpha = stage_view(scene, stage_mm)
+  img = scene.backdrop * (1 - salpha[..., None]) + srgb
+  return img * (1 - scene.sheath_alpha[..., None]) + scene.sheath_rgb
+
+
+def gain_at(scene: Scene, t: float) -> float:
+  return scene.gain * (1.0 + scene.drift_amp * math.sin(2 * math.pi * scene.drift_hz * t + scene.drift_phase))
+
+
+def render_frame(scene: Scene, empty: np.ndarray, cath: CatheterImage, t: float,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """One camera frame.
+
+  Args:
+    scene: the sequence's scene.
+    empty: compose_empty(scene, stage) for this frame's stage position.
+    cath: the catheter layer.
+    t: frame time (s), for the illumination drift.
+    rng: source of the sensor noise.
+
+  Returns:
+    (frame (H,W,3) uint8 RGB, mask (H,W) bool catheter pixels, electrode (H,W) bool).
+  """
+  img = empty.copy()
+  x0, y0, x1, y1 = cath.box
+  roi = img[y0:y1, x0:x1]
+  a = cath.alpha[..., None]
+  # The sheath is in front of the catheter.
+  sheath_a = scene.sheath_alpha[y0:y1, x0:x1, None]
+  vis = a * (1 - sheath_a)
+  bg = empty[y0:y1, x0:x1]
+  roi[:] = bg * (1 - vis) + cath.rgb * vis
+  img *= gain_at(scene, t)
+  img += NOISE_SIGMA * rng.standard_normal(img.shape, dtype=np.float32)
+  frame = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+  mask = np.zeros((HEIGHT, WIDTH), bool)
+  mask[y0:y1, x0:x1] = vis[..., 0] >= 0.5
+  electrode = np.zeros((HEIGHT, WIDTH), bool)
+  electrode[y0:y1, x0:x1] = (cath.electrode * (1 - sheath_a[..., 0])) >= 0.5
+  return frame, mask, electrode
+
+
+def render_plate(scene: Scene, empty: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+  """The background plate: the empty scene at base gain with sensor noise, (H, W, 3) uint8."""
+  img = empty * scene.gain + NOISE_SIGMA * rng.standard_normal(empty.shape, dtype=np.float32)
+  return np.clip(np.rint(img), 0, 255).astype(np.uint8)

@@ -1,0 +1,183 @@
+"""Tests of the simulated rig: files, determinism, physics (hysteresis, signs) and rendering truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import cv2
+import numpy as np
+import pytest
+
+from cforce.data import recording
+from cforce.data import sim
+from cforce.data.sim import mechanics
+from cforce.data.sim import render
+
+
+def _files(root: pathlib.Path) -> dict[str, bytes]:
+  return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory) -> pathlib.Path:
+  out = tmp_path_factory.mktemp("sim") / "a"
+  sim.simulate_dataset(out, 2, seed=0, preset="small", progress=False)
+  return out
+
+
+@pytest.fixture(scope="module")
+def recs(small) -> list[recording.Recording]:
+  return [recording.load_recording(p) for p in recording.list_recordings(small)]
+
+
+def test_every_sequence_loads(small, recs):
+  assert len(recs) == 2
+  for rec in recs:
+    assert 20 <= rec.num_frames <= 40
+    assert rec.frames.shape[1:] == (480, 640, 3)
+    assert rec.background is not None
+    assert set(rec.truth) == {"mask", "electrode_mask", "tip_angle_deg", "tip_axis_deg", "tip_xy_px", "contact"}
+    assert rec.truth["mask"].shape == rec.frames.shape[:3] and rec.truth["mask"].dtype == bool
+    assert rec.truth["tip_xy_px"].shape == (rec.num_frames, 2)
+    # Camera at 10 Hz with slight jitter, sensor at 100 Hz.
+    dt = np.diff(rec.frame_times)
+    assert np.all(np.abs(dt - 0.1) < 0.01) and dt.std() > 1e-4
+    np.testing.assert_allclose(np.diff(rec.force_log_times), 0.01, atol=1e-6)
+    assert -37 <= rec.meta["tissue_angle_deg"] <= -10
+    assert 0 <= rec.meta["amplitude_mm"] <= 12.5
+    assert rec.meta["frequency_hz"] in (0.02, 0.05, 0.1, 0.15, 0.2, 0.25)
+  stats = (small / "stats.json").read_text()
+  assert '"num_frames"' in stats
+
+
+def test_deterministic_and_seed_sensitive(small, tmp_path):
+  again = tmp_path / "b"
+  sim.simulate_dataset(again, 2, seed=0, preset="small", progress=False)
+  assert _files(small) == _files(again)
+  other = tmp_path / "c"
+  sim.simulate_dataset(other, 1, seed=1, preset="small", progress=False)
+  a, c = _files(small), _files(other)
+  assert a["seq_0000/force.csv"] != c["seq_0000/force.csv"]
+  assert a["seq_0000/frames/000000.png"] != c["seq_0000/frames/000000.png"]
+
+
+def test_small_statistics_plausible(recs):
+  f = np.concatenate([r.force for r in recs])
+  assert -0.3 < f[:, 1].min() < -0.02  # pressing
+  assert f[:, 1].max() < 0.02  # the tip never pulls on the phantom beyond noise
+  assert np.all(np.abs(f[:, 0]) < 0.3)
+  assert -0.2 < f[:, 1].mean() < 0.0
+  contact = np.concatenate([r.truth["contact"] for r in recs])
+  assert contact.mean() > 0.5
+  # Out of contact the log is sensor noise only (a few mN).
+  assert np.all(np.abs(f[~contact]) < 0.015)
+
+
+def _orientation_deg(mask: np.ndarray) -> float:
+  """Second-moment orientation of a binary blob in the shared convention (CCW on screen)."""
+  m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+  theta_img = 0.5 * math.atan2(2 * m["mu11"], m["mu20"] - m["mu02"])  # y down
+  return render.fold_deg(-math.degrees(theta_img))
+
+
+def test_truth_tip_axis_matches_rendered_electrode(recs):
+  for rec in recs:
+    for k in range(0, rec.num_frames, 5):
+      got = _orientation_deg(rec.truth["electrode_mask"][k])
+      want = float(rec.truth["tip_axis_deg"][k])
+      assert abs(render.fold_deg(got - want)) < 1.0, (rec.name, k, got, want)
+      rel = render.fold_deg(want - rec.meta["tissue_angle_deg"])
+      assert abs(rel - float(rec.truth["tip_angle_deg"][k])) < 1e-3
+      # The tip position is the distal end of the electrode.
+      ys, xs = np.nonzero(rec.truth["electrode_mask"][k])
+      d = np.hypot(xs - rec.truth["tip_xy_px"][k, 0], ys - rec.truth["tip_xy_px"][k, 1])
+      assert d.min() < 2.0 and d.max() < 4.6 / rec.meta["mm_per_px"]
+
+
+def test_brightness_budget(recs):
+  """The tip electrode is bright everywhere; nothing else bright unless on the border or metal."""
+  for rec in recs:
+    for k in (0, rec.num_frames - 1):
+      gray = cv2.cvtColor(rec.frames[k], cv2.COLOR_RGB2GRAY)
+      el = rec.truth["electrode_mask"][k]
+      core = cv2.erode(el.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+      assert core.sum() > 0.5 * (4 * 2) / rec.meta["mm_per_px"] ** 2
+      assert gray[core].min() > 0.6 * 255 + 15
+      bright = gray > 0.6 * 255
+      cath = cv2.dilate(rec.truth["mask"][k].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+      assert not np.any(bright & ~cath)
+
+
+def test_catheter_stands_out_from_background(recs):
+  for rec in recs:
+    k = rec.num_frames - 1  # stage held: the plate shows this phantom position
+    m = cv2.erode(rec.truth["mask"][k].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    diff = np.linalg.norm(rec.frames[k].astype(float) - rec.background.astype(float), axis=-1)
+    assert np.quantile(diff[m], 0.01) > 40
+    assert np.quantile(diff[~rec.truth["mask"][k]], 0.999) < 20
+
+
+def _probe(**over) -> mechanics.Sequence:
+  base = dict(duration_s=0.0, exit_xy=(50.0, -8.0), shaft_angle_deg=202.0, shaft_mm=3.0,
+              tissue_angle_deg=-22.0, amplitude_mm=0.0, frequency_hz=0.1, knob_offset_mm=3.0,
+              insertion_mm=0.0, insertion_hz=0.05, insertion_phase=0.0, actuator_lag_s=0.05,
+              dead_zone_mm=0.0, backlash_mm=0.0, gap_mm=0.0, stage_speed_mm_s=0.0,
+              stage_latency_s=0.0, contact_along_mm=0.0, k_n=0.16, hc_damping=1.0, k_t=0.15,
+              mu_s=1.1, mu_k=0.9, noise_n=0.0, bias_n=(0.0, 0.0))
+  base.update(over)
+  return mechanics.Sequence(**base)
+
+
+def _run_probe(seq: mechanics.Sequence, preload_mm: float = 0.4) -> mechanics.Trajectory:
+  """Phantom fixed with the tip pressed preload_mm into it at t = 0."""
+  cath = mechanics.Catheter()
+  free = mechanics.simulate_mechanics(cath, dataclasses.replace(seq, duration_s=0.0), np.zeros((1, 2)),
+                                      stage_enabled=False)
+  phi = math.radians(seq.tissue_angle_deg)
+  n = np.array([-math.sin(phi), math.cos(phi)])
+  origin = free.surface_origin + preload_mm * n  # gap 0 → preload
+  n_log = int(math.floor(seq.duration_s * 100 + 1e-9)) + 1
+  return mechanics.simulate_mechanics(cath, seq, np.zeros((n_log, 2)), stage_enabled=False,
+                                      surface_origin=tuple(origin))
+
+
+def test_hysteresis_loading_vs_unloading():
+  seq = _probe(duration_s=20.0, amplitude_mm=8.0, frequency_hz=0.05)
+  tr = _run_probe(seq)
+  assert tr.contact[1000:].all()
+  x = tr.tendon_mm
+  top = int(np.argmax(x))
+  up = slice(500, top)  # wire pulled in (loading)
+  down = slice(top, 19500)  # released (unloading)
+  assert np.all(np.diff(x[up]) >= -1e-9) and np.all(np.diff(x[down]) <= 1e-9)
+  for level in (6.0, 8.0, 9.0):
+    i = up.start + int(np.argmin(np.abs(x[up] - level)))
+    j = down.start + int(np.argmin(np.abs(x[down] - level)))
+    assert abs(x[i] - x[j]) < 0.01
+    diff = np.abs(tr.force[i] - tr.force[j])
+    assert diff.max() > 0.02, (level, tr.force[i], tr.force[j])
+
+
+def test_pressing_gives_negative_fz_and_grows_with_pull():
+  seq = _probe(duration_s=10.0, amplitude_mm=8.0, frequency_hz=0.05)
+  tr = _run_probe(seq)
+  fz = tr.force[::100, 1]
+  assert np.all(fz[5:] < 0)
+  # More wire pull presses harder: Fz at the top of the stroke well below its start.
+  assert tr.force[-1, 1] < tr.force[500, 1] - 0.05
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_tangential_sign_follows_image_x(direction):
+  """Dragging the stuck tip towards +image x pulls the phantom that way: Fx > 0 (and vice versa)."""
+  seq = _probe(duration_s=2.0, insertion_mm=direction * 0.8, insertion_hz=0.1)
+  tr = _run_probe(seq, preload_mm=0.8)
+  cath = mechanics.Catheter()
+  x0 = render.to_px(mechanics.chain(cath, seq, tr.q[300])[-1], 0.09)[0]
+  x1 = render.to_px(mechanics.chain(cath, seq, tr.q[-1])[-1], 0.09)[0]
+  dfx = tr.force[-1, 0] - tr.force[300, 0]
+  assert tr.contact[300:].all()
+  assert abs(x1 - x0) > 1.0 and abs(dfx) > 0.005
+  assert np.sign(dfx) == np.sign(x1 - x0)
