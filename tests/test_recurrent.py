@@ -55,7 +55,7 @@ def _random_params(variables, seed):
 
 
 def _init(module, x, mask, seed):
-  return _random_params(jax.jit(module.init)(jax.random.key(0), x, mask), seed)
+  return _random_params(jax.eval_shape(module.init, jax.random.key(0), x, mask), seed)
 
 
 def _np_stack(kind, params, x):
@@ -123,14 +123,16 @@ def test_padding_invariance(kind, batch):
 def test_parameter_names_and_shapes():
   x = np.zeros((2, 3, D), np.float32)
   mask = np.ones((2, 3), bool)
-  lstm = jax.jit(recurrent.RecurrentStack('lstm', (5, 3)).init)(jax.random.key(0), x, mask)['params']
-  assert jax.tree_util.tree_map(jnp.shape, lstm) == {
+  lstm = jax.tree_util.tree_map(jnp.shape, jax.eval_shape(recurrent.RecurrentStack('lstm', (5, 3)).init,
+                                                           jax.random.key(0), x, mask)['params'])
+  assert lstm == {
       'layer_0': {'input': {'kernel': (D, 20), 'bias': (20,)}, 'recurrence': {'recurrent_kernel': (5, 20)}},
       'layer_1': {'input': {'kernel': (5, 12), 'bias': (12,)}, 'recurrence': {'recurrent_kernel': (3, 12)}},
   }
   # Keras' unit_forget_bias: the forget-gate quarter of the bias starts at 1.
-  np.testing.assert_array_equal(lstm['layer_0']['input']['bias'], np.repeat([0.0, 1.0, 0.0, 0.0], 5))
-  gru = jax.jit(recurrent.RecurrentStack('gru', (5,)).init)(jax.random.key(0), x, mask)['params']
+  bias = jax.jit(recurrent.LSTMLayer(5).init)(jax.random.key(0), x, mask)['params']['input']['bias']
+  np.testing.assert_array_equal(bias, np.repeat([0.0, 1.0, 0.0, 0.0], 5))
+  gru = jax.eval_shape(recurrent.RecurrentStack('gru', (5,)).init, jax.random.key(0), x, mask)['params']
   assert jax.tree_util.tree_map(jnp.shape, gru) == {
       'layer_0': {'input': {'kernel': (D, 15), 'bias': (15,)},
                   'recurrence': {'recurrent_kernel': (5, 15), 'recurrent_bias': (15,)}}}

@@ -52,7 +52,7 @@ def setup():
   x = rng.normal(size=(3, 6, D)).astype(np.float32)
   mask = np.arange(6)[None] < lengths[:, None]
   model = transformer.TransformerDecoder(num_layers=1, num_heads=1, mlp_dim=2)
-  variables = _random_params(jax.jit(model.init)(jax.random.key(0), x, mask), 1)
+  variables = _random_params(jax.eval_shape(model.init, jax.random.key(0), x, mask), 1)
   return model, variables, x, mask, lengths, jax.jit(model.apply)
 
 
@@ -115,7 +115,7 @@ def test_sinusoidal_encoding_values():
 def test_dropout_needs_rng_and_changes_output(setup):
   _, _, x, mask, _, _ = setup
   model = transformer.TransformerDecoder(dropout=0.5)
-  variables = jax.jit(model.init)(jax.random.key(0), x, mask)
+  variables = _random_params(jax.eval_shape(model.init, jax.random.key(0), x, mask), 3)
   apply = jax.jit(model.apply, static_argnames='train')
   y_eval = apply(variables, x, mask, train=False)
   y_a = apply(variables, x, mask, train=True, rngs={'dropout': jax.random.key(1)})
