@@ -1,0 +1,296 @@
+"""The paper's force estimators (Table III), assembled from a model config.
+
+A network has one stream per modality ('shape' images, 'flow' stacked TV-L1 flow):
+
+  ResNet backbone, shared across time  ->  Dense + ReLU  ->  (+ tip angle, shape stream only)
+  -> temporal block  ->  fusion  ->  head: Dense + ReLU per `model.head` width  ->  Dense(2): (Fx, Fz) in N
+
+The backbone runs time-distributed (the (B, T) frames reshaped to one B·T batch through one set of
+weights). With `model.backbone.frozen` the network takes cached backbone features instead of images and
+holds no backbone parameters; `backbone(model_cfg, modality)` is the network that computes the cache.
+
+Temporal blocks and fusion:
+  fusion 'none'   one modality; its LSTM/GRU stack or transformer decoder feeds the head.
+  fusion 'concat' late fusion: per-step outputs of every modality's temporal block, concatenated.
+  fusion 'mfn'    LSTM stacks fused by the Memory Fusion Network (`cforce.models.mfn`); per-step
+                  [h of every stream, memory u] feeds the head.
+The head runs at every frame, so the output is a force per frame, (B, T, 2), zero at padded frames.
+
+Table III as read here (`default_model_config`; "a-b,c,d-e,f,2" = dense - temporal - head):
+  lstm_shape          shape 2048 - LSTM 512,256,64                     - head 2048,1024,2
+  lstm_flow           flow 2048 - LSTM 512,128,64                      - head 1024,2 (the table's row)
+  lstm_concat / _mfn  shape 2048 - LSTM 512,256,64; flow 1024 - LSTM 256,64 - head 2048,1024,2
+  gru_shape           shape 2048 - GRU 512,256,64                      - head 2048,1024,2
+  gru_flow            flow 2048 - GRU 256,64                           - head 2048,1024,2
+  gru_concat          shape 2048 - GRU 256,64; flow 2048 - GRU 256,64  - head 2048,1024,2
+  transformer_*       dense 2048 - 1 decoder layer (1 head, feed-forward 2) per modality - head 2048,1024,2
+The fused rows list no head; §III-G puts "2048, 1024, and 2 neurons ... in all the models".
+`model.shape_layers` / `model.flow_layers` are unused by the transformer networks.
+
+Inputs and units:
+  inputs['shape'] (B, T, S, S, 3) normalised images, or (B, T, F) features when frozen;
+  inputs['flow']  (B, T, S, S, 2·flow_stack) or (B, T, F); inputs['angle'] (B, T) degrees.
+  The angle joins the shape features in radians (π/180 per degree), so the tip's ±90° range is ±1.57,
+  on the scale of the ReLU features rather than 50 times larger.
+  `model.flow_stack` (L, flow fields per frame; the flow backbone takes 2L channels) must equal the
+  dataset's `flow_stack`.
+
+Backbone BatchNorm: by default it uses its running statistics even when training
+(`model.backbone.train_batch_norm=False`), the usual choice when fine-tuning pretrained weights on
+batches of a few sequences, whose padded frames would otherwise enter the batch statistics. With True,
+training uses batch statistics and `apply` must be given `mutable=['batch_stats']`.
+
+Parameter names: `{modality}_backbone` (a `cforce.models.resnet.ResNet` tree, so converted weights slot
+in as they are), `{modality}_dense`, `{modality}_{lstm|gru|transformer}` or `mfn`, `head_{i}`, `out`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from cforce.errors import ConfigError
+from cforce.models import mfn as mfn_lib
+from cforce.models import recurrent
+from cforce.models import resnet
+from cforce.models import transformer as transformer_lib
+
+Array = jax.Array
+
+NETWORKS = ('lstm_shape', 'lstm_flow', 'lstm_concat', 'lstm_mfn', 'gru_shape', 'gru_flow', 'gru_concat',
+            'transformer_shape', 'transformer_flow', 'transformer_concat')
+MODALITIES = ('shape', 'flow')
+TEMPORAL = ('lstm', 'gru', 'transformer')
+FUSIONS = ('none', 'concat', 'mfn')
+
+# name -> modalities, temporal, fusion, and the Table III sizes that differ from the schema defaults.
+_TABLE_III: dict[str, dict[str, Any]] = {
+    'lstm_shape': dict(modalities=('shape',), temporal='lstm', fusion='none'),
+    'lstm_flow': dict(modalities=('flow',), temporal='lstm', fusion='none', flow_dense=2048,
+                      flow_layers=(512, 128, 64), head=(1024,)),
+    'lstm_concat': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='concat'),
+    'lstm_mfn': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='mfn'),
+    'gru_shape': dict(modalities=('shape',), temporal='gru', fusion='none'),
+    'gru_flow': dict(modalities=('flow',), temporal='gru', fusion='none', flow_dense=2048),
+    'gru_concat': dict(modalities=('shape', 'flow'), temporal='gru', fusion='concat', flow_dense=2048,
+                       shape_layers=(256, 64)),
+    'transformer_shape': dict(modalities=('shape',), temporal='transformer', fusion='none'),
+    'transformer_flow': dict(modalities=('flow',), temporal='transformer', fusion='none', flow_dense=2048),
+    'transformer_concat': dict(modalities=('shape', 'flow'), temporal='transformer', fusion='concat',
+                               flow_dense=2048),
+}
+
+
+def default_model_config(name: str) -> ml_collections.ConfigDict:
+  """The `model` config section of a Table-III network at the paper's sizes (see the module docstring).
+
+  Raises ConfigError for an unknown name.
+  """
+  if name not in _TABLE_III:
+    raise ConfigError(f'model.name: unknown network {name!r}; expected one of {", ".join(NETWORKS)}')
+  row = _TABLE_III[name]
+  cfg = ml_collections.ConfigDict()
+  cfg.name = name
+  cfg.modalities = row['modalities']
+  cfg.temporal = row['temporal']
+  cfg.fusion = row['fusion']
+  cfg.backbone = ml_collections.ConfigDict(dict(
+      depth=101, variant='keras', width=64, weights='', frozen=False, train_batch_norm=False,
+      normalization_shape='keras_caffe', normalization_flow='flow'))
+  cfg.flow_stack = 10
+  cfg.shape_dense = row.get('shape_dense', 2048)
+  cfg.flow_dense = row.get('flow_dense', 1024)
+  cfg.use_angle = 'shape' in row['modalities']
+  cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
+  cfg.flow_layers = row.get('flow_layers', (256, 64))
+  cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True))
+  cfg.mfn = ml_collections.ConfigDict(dict(d_attention=128, d_mem=32, hidden=32, dropout=0.0,
+                                           gates_see_memory=True))
+  cfg.head = row.get('head', (2048, 1024))
+  cfg.dropout = 0.0
+  return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamSpec:
+  """One modality's stream: backbone (None when fed cached features), dense width, temporal sizes."""
+
+  modality: str
+  dense: int
+  layers: tuple[int, ...]
+  use_angle: bool
+  backbone_depth: int | None
+  backbone_variant: str
+  backbone_width: int
+  in_channels: int
+
+
+def _in_channels(model_cfg: ml_collections.ConfigDict, modality: str) -> int:
+  if modality == 'shape':
+    return 3
+  flow_stack = int(model_cfg.flow_stack)
+  if flow_stack < 1:
+    raise ConfigError(f'model.flow_stack: must be >= 1, got {flow_stack}')
+  return 2 * flow_stack
+
+
+def backbone(model_cfg: ml_collections.ConfigDict, modality: str) -> resnet.ResNet:
+  """The ResNet of a modality's stream (flow: 2·model.flow_stack input channels), for feature caching.
+
+  Its variables are those under `{modality}_backbone` in a non-frozen estimator built from the same
+  config; its pooled output (B, feature_dim) is what a frozen estimator takes as inputs[modality].
+  """
+  if modality not in MODALITIES:
+    raise ConfigError(f'modality: unknown {modality!r}; expected one of {MODALITIES}')
+  bb = model_cfg.backbone
+  if int(bb.depth) not in (18, 34, 50, 101, 152):
+    raise ConfigError(f'model.backbone.depth: must be one of 18, 34, 50, 101, 152, got {bb.depth}')
+  if bb.variant not in resnet.VARIANTS:
+    raise ConfigError(f'model.backbone.variant: must be one of {resnet.VARIANTS}, got {bb.variant!r}')
+  return resnet.ResNet(depth=int(bb.depth), variant=bb.variant, in_channels=_in_channels(model_cfg, modality),
+                       width=int(bb.width))
+
+
+def _check(cond: bool, field: str, problem: str) -> None:
+  if not cond:
+    raise ConfigError(f'model.{field}: {problem}')
+
+
+def _sizes(value: Sequence[int], field: str) -> tuple[int, ...]:
+  sizes = tuple(int(v) for v in value)
+  _check(all(s > 0 for s in sizes), field, f'sizes must be positive, got {sizes}')
+  return sizes
+
+
+def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
+  """The estimator module described by a model config (schema in `default_model_config`).
+
+  Raises ConfigError naming the field for an inconsistent config.
+  """
+  modalities = tuple(model_cfg.modalities)
+  _check(len(modalities) > 0 and len(set(modalities)) == len(modalities)
+         and all(m in MODALITIES for m in modalities), 'modalities',
+         f'must be distinct entries of {MODALITIES}, got {modalities}')
+  _check(model_cfg.temporal in TEMPORAL, 'temporal', f'must be one of {TEMPORAL}, got {model_cfg.temporal!r}')
+  _check(model_cfg.fusion in FUSIONS, 'fusion', f'must be one of {FUSIONS}, got {model_cfg.fusion!r}')
+  if model_cfg.fusion == 'none':
+    _check(len(modalities) == 1, 'fusion', f"'none' takes one modality, got {modalities}")
+  else:
+    _check(len(modalities) > 1, 'fusion', f'{model_cfg.fusion!r} needs two or more modalities, got {modalities}')
+  if model_cfg.fusion == 'mfn':
+    _check(model_cfg.temporal == 'lstm', 'temporal', f"fusion 'mfn' runs on LSTMs, got {model_cfg.temporal!r}")
+  use_angle = bool(model_cfg.use_angle)
+  _check(not use_angle or 'shape' in modalities, 'use_angle', 'the tip angle joins the shape stream, '
+         f'which {modalities} lacks')
+  frozen = bool(model_cfg.backbone.frozen)
+  streams = []
+  for m in modalities:
+    net = backbone(model_cfg, m)
+    dense = int(model_cfg[f'{m}_dense'])
+    _check(dense > 0, f'{m}_dense', f'must be positive, got {dense}')
+    layers = _sizes(model_cfg[f'{m}_layers'], f'{m}_layers')
+    if model_cfg.temporal != 'transformer':
+      _check(len(layers) > 0, f'{m}_layers', 'needs at least one recurrent layer')
+    streams.append(StreamSpec(modality=m, dense=dense, layers=layers, use_angle=use_angle and m == 'shape',
+                              backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
+                              backbone_width=net.width, in_channels=net.in_channels))
+  tcfg, mcfg = model_cfg.transformer, model_cfg.mfn
+  return Estimator(
+      streams=tuple(streams), temporal=model_cfg.temporal, fusion=model_cfg.fusion,
+      head=_sizes(model_cfg.head, 'head'), dropout=float(model_cfg.dropout),
+      train_batch_norm=bool(model_cfg.backbone.train_batch_norm),
+      transformer_layers=int(tcfg.num_layers), transformer_heads=int(tcfg.num_heads),
+      transformer_mlp_dim=int(tcfg.mlp_dim), transformer_dropout=float(tcfg.dropout),
+      transformer_causal=bool(tcfg.causal), mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
+      mfn_hidden=int(mcfg.hidden), mfn_dropout=float(mcfg.dropout),
+      mfn_gates_see_memory=bool(mcfg.gates_see_memory))
+
+
+class Estimator(nn.Module):
+  """A Table-III force estimator; build it with `build(model_cfg)` (see the module docstring)."""
+
+  streams: tuple[StreamSpec, ...]
+  temporal: str
+  fusion: str
+  head: tuple[int, ...]
+  dropout: float = 0.0
+  train_batch_norm: bool = False
+  transformer_layers: int = 1
+  transformer_heads: int = 1
+  transformer_mlp_dim: int = 2
+  transformer_dropout: float = 0.0
+  transformer_causal: bool = True
+  mfn_d_attention: int = 128
+  mfn_d_mem: int = 32
+  mfn_hidden: int = 32
+  mfn_dropout: float = 0.0
+  mfn_gates_see_memory: bool = True
+
+  def _encode(self, spec: StreamSpec, x: Array, angle: Array | None, train: bool) -> Array:
+    """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+1])."""
+    if spec.backbone_depth is None:
+      if x.ndim != 3:
+        raise ConfigError(f"model.backbone.frozen: True takes cached features (B, T, F) as inputs['{spec.modality}'], "
+                          f'got shape {x.shape}')
+    else:
+      if x.ndim != 5:
+        raise ConfigError(f"model.backbone.frozen: False takes images (B, T, H, W, C) as inputs['{spec.modality}'], "
+                          f'got shape {x.shape}')
+      b, t = x.shape[:2]
+      net = resnet.ResNet(depth=spec.backbone_depth, variant=spec.backbone_variant, in_channels=spec.in_channels,
+                          width=spec.backbone_width, name=f'{spec.modality}_backbone')
+      x = net(x.reshape((b * t,) + x.shape[2:]), train=train and self.train_batch_norm).reshape(b, t, -1)
+    x = nn.relu(nn.Dense(spec.dense, name=f'{spec.modality}_dense')(x))
+    x = nn.Dropout(self.dropout, deterministic=not train)(x)
+    if spec.use_angle:
+      x = jnp.concatenate([x, (angle * (math.pi / 180.0))[..., None].astype(x.dtype)], axis=-1)
+    return x
+
+  def _temporal(self, spec: StreamSpec, x: Array, mask: Array, train: bool) -> Array:
+    """(B, T, D) -> per-step output of the modality's temporal block."""
+    name = f'{spec.modality}_{self.temporal}'
+    if self.temporal == 'transformer':
+      return transformer_lib.TransformerDecoder(
+          num_layers=self.transformer_layers, num_heads=self.transformer_heads, mlp_dim=self.transformer_mlp_dim,
+          dropout=self.transformer_dropout, causal=self.transformer_causal, name=name)(x, mask, train)
+    y, _ = recurrent.RecurrentStack(self.temporal, spec.layers, name=name)(x, mask)
+    return y
+
+  @nn.compact
+  def __call__(self, inputs: Mapping[str, Array], mask: Array, train: bool = False) -> Array:
+    """inputs: per-modality frames or features and 'angle' (B, T) degrees; mask (B, T) bool, right-padded.
+
+    Returns (B, T, 2) float32 force (Fx, Fz) per frame in N, zero at padded frames.
+    """
+    mask = jnp.asarray(mask, jnp.bool_)
+    angle = inputs.get('angle')
+    if any(s.use_angle for s in self.streams) and angle is None:
+      raise ConfigError("model.use_angle: True needs inputs['angle']")
+    feats = [self._encode(s, inputs[s.modality], angle, train) for s in self.streams]
+    if self.fusion == 'mfn':
+      y, _ = mfn_lib.MFN(layers=tuple(s.layers for s in self.streams), d_attention=self.mfn_d_attention,
+                         d_mem=self.mfn_d_mem, hidden=self.mfn_hidden, dropout=self.mfn_dropout,
+                         gates_see_memory=self.mfn_gates_see_memory, name='mfn')(feats, mask, train)
+    else:
+      y = jnp.concatenate([self._temporal(s, f, mask, train) for s, f in zip(self.streams, feats)], axis=-1)
+    for i, width in enumerate(self.head):
+      y = nn.relu(nn.Dense(width, name=f'head_{i}')(y))
+      y = nn.Dropout(self.dropout, deterministic=not train)(y)
+    force = nn.Dense(2, name='out')(y)
+    return jnp.where(mask[..., None], force, 0.0)
+
+
+def count_params(variables: Mapping[str, Any]) -> int:
+  """Number of scalars in `variables['params']` (BatchNorm statistics are not parameters).
+
+  Works on arrays and on `jax.eval_shape` results alike.
+  """
+  params = variables['params'] if 'params' in variables else variables
+  return int(sum(np.prod(leaf.shape, dtype=np.int64) for leaf in jax.tree_util.tree_leaves(params)))

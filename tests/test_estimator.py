@@ -1,0 +1,235 @@
+"""The ten Table-III networks: configs, shapes, masks, gradients, the image and cached-feature paths."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cforce.errors import ConfigError
+from cforce.models import estimator
+from cforce.models import resnet
+
+B, T, S = 2, 4, 32
+FLOW_STACK = 2
+LENGTHS = np.array([4, 2])
+MASK = np.arange(T)[None] < LENGTHS[:, None]
+
+# Table III, written out independently of the estimator's own table:
+# name -> (modalities, temporal, fusion, shape dense, flow dense, shape layers, flow layers, head)
+TABLE_III = {
+    'lstm_shape': (('shape',), 'lstm', 'none', 2048, None, (512, 256, 64), None, (2048, 1024)),
+    'lstm_flow': (('flow',), 'lstm', 'none', None, 2048, None, (512, 128, 64), (1024,)),
+    'lstm_concat': (('shape', 'flow'), 'lstm', 'concat', 2048, 1024, (512, 256, 64), (256, 64), (2048, 1024)),
+    'lstm_mfn': (('shape', 'flow'), 'lstm', 'mfn', 2048, 1024, (512, 256, 64), (256, 64), (2048, 1024)),
+    'gru_shape': (('shape',), 'gru', 'none', 2048, None, (512, 256, 64), None, (2048, 1024)),
+    'gru_flow': (('flow',), 'gru', 'none', None, 2048, None, (256, 64), (2048, 1024)),
+    'gru_concat': (('shape', 'flow'), 'gru', 'concat', 2048, 2048, (256, 64), (256, 64), (2048, 1024)),
+    'transformer_shape': (('shape',), 'transformer', 'none', 2048, None, None, None, (2048, 1024)),
+    'transformer_flow': (('flow',), 'transformer', 'none', None, 2048, None, None, (2048, 1024)),
+    'transformer_concat': (('shape', 'flow'), 'transformer', 'concat', 2048, 2048, None, None, (2048, 1024)),
+}
+
+
+def _tiny_config(name, frozen):
+  """The paper's layout at 1/64 of its widths, on a ResNet18 of width 8."""
+  cfg = estimator.default_model_config(name)
+  small = lambda v: max(2, v // 64)
+  cfg.backbone.depth, cfg.backbone.width, cfg.backbone.frozen = 18, 8, frozen
+  cfg.flow_stack = FLOW_STACK
+  cfg.shape_dense, cfg.flow_dense = small(cfg.shape_dense), small(cfg.flow_dense)
+  cfg.shape_layers = tuple(small(v) for v in cfg.shape_layers)
+  cfg.flow_layers = tuple(small(v) for v in cfg.flow_layers)
+  cfg.head = tuple(small(v) for v in cfg.head)
+  return cfg
+
+
+def _inputs(cfg, frozen, seed=0):
+  rng = np.random.default_rng(seed)
+  inputs = {'angle': rng.uniform(-90, 90, size=(B, T)).astype(np.float32)}
+  for m in cfg.modalities:
+    if frozen:
+      shape = (B, T, resnet.feature_dim(18, 8))
+    else:
+      shape = (B, T, S, S, 3 if m == 'shape' else 2 * FLOW_STACK)
+    inputs[m] = rng.normal(size=shape).astype(np.float32)
+  return inputs
+
+
+def _variables(net, inputs, seed):
+  """Random variables of init's structure without compiling init: He-scaled kernels, small biases,
+  BatchNorm/LayerNorm scales near 1, positive running variances."""
+  shapes = jax.eval_shape(net.init, jax.random.key(0), inputs, MASK)
+  rng = np.random.default_rng(seed)
+
+  def fill(path, leaf):
+    key = path[-1].key
+    if key in ('kernel', 'recurrent_kernel'):
+      fan_in = math.prod(leaf.shape[:-1])
+      value = rng.normal(size=leaf.shape) * math.sqrt(2.0 / fan_in)
+    elif key == 'scale':
+      value = 1.0 + 0.1 * rng.normal(size=leaf.shape)
+    elif key == 'var':
+      value = 1.0 + 0.1 * np.abs(rng.normal(size=leaf.shape))
+    else:
+      value = 0.1 * rng.normal(size=leaf.shape)
+    return value.astype(np.float32)
+
+  return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def _loss_and_grad(net, variables):
+  target = np.random.default_rng(5).normal(size=(B, T, 2)).astype(np.float32)
+
+  def loss(params, inputs):
+    force = net.apply({**variables, 'params': params}, inputs, MASK)
+    return jnp.sum(jnp.where(MASK[..., None], (force - target) ** 2, 0.0)), force
+
+  return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+def _assert_all_gradients_nonzero(grads):
+  flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+  dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.asarray(g) != 0)]
+  assert not dead, f'parameters without gradient: {dead}'
+  assert all(np.all(np.isfinite(g)) for _, g in flat)
+
+
+def test_default_configs_follow_table_iii():
+  assert estimator.NETWORKS == tuple(TABLE_III)
+  for name, (mods, temporal, fusion, sd, fd, sl, fl, head) in TABLE_III.items():
+    cfg = estimator.default_model_config(name)
+    assert (cfg.name, tuple(cfg.modalities), cfg.temporal, cfg.fusion) == (name, mods, temporal, fusion)
+    assert tuple(cfg.head) == head
+    if sd is not None:
+      assert cfg.shape_dense == sd
+    if fd is not None:
+      assert cfg.flow_dense == fd
+    if sl is not None:
+      assert tuple(cfg.shape_layers) == sl
+    if fl is not None:
+      assert tuple(cfg.flow_layers) == fl
+    assert cfg.use_angle == ('shape' in mods)
+    assert (cfg.backbone.depth, cfg.flow_stack) == (101, 10)
+    assert (cfg.transformer.num_heads, cfg.transformer.mlp_dim, cfg.transformer.num_layers) == (1, 2, 1)
+    assert (cfg.mfn.d_attention, cfg.mfn.d_mem, cfg.mfn.hidden) == (128, 32, 32)
+  with pytest.raises(ConfigError, match='model.name'):
+    estimator.default_model_config('lstm_both')
+
+
+@pytest.mark.parametrize('name', estimator.NETWORKS)
+def test_features_path(name):
+  """Shapes, masking, padding invariance, the angle input and a gradient to every parameter (jitted)."""
+  cfg = _tiny_config(name, frozen=True)
+  net = estimator.build(cfg)
+  inputs = _inputs(cfg, frozen=True)
+  variables = _variables(net, inputs, seed=1)
+  assert not any(k.endswith('_backbone') for k in variables['params'])
+  step = _loss_and_grad(net, variables)
+  (loss, force), grads = step(variables['params'], inputs)
+  assert force.shape == (B, T, 2) and force.dtype == jnp.float32
+  np.testing.assert_array_equal(np.asarray(force)[~MASK], 0.0)
+  assert np.isfinite(loss) and np.abs(np.asarray(force)[MASK]).min() > 0
+  _assert_all_gradients_nonzero(grads)
+  # Garbage in padded frames (features and angle) changes nothing.
+  noisy = {k: v.copy() for k, v in inputs.items()}
+  for v in noisy.values():
+    v[~MASK] = 1e3
+  (_, force_noisy), _ = step(variables['params'], noisy)
+  np.testing.assert_allclose(force_noisy, force, atol=1e-5)
+  # The angle reaches the networks with a shape stream, and only those.
+  tilted = {**inputs, 'angle': inputs['angle'] + 20.0}
+  (_, force_tilted), _ = step(variables['params'], tilted)
+  moved = np.abs(np.asarray(force_tilted) - np.asarray(force))[MASK].max()
+  assert (moved > 1e-5) == ('shape' in cfg.modalities), moved
+
+
+def test_image_path_gradients_and_frozen_equivalence():
+  """lstm_mfn from images: both backbones get gradients, and the network equals its frozen twin fed
+  the features `backbone()` computes (every other network shares this encoder code)."""
+  cfg = _tiny_config('lstm_mfn', frozen=False)
+  net = estimator.build(cfg)
+  images = _inputs(cfg, frozen=False)
+  variables = _variables(net, images, seed=2)
+  assert set(variables['batch_stats']) == {'shape_backbone', 'flow_backbone'}
+  (_, force), grads = _loss_and_grad(net, variables)(variables['params'], images)
+  assert force.shape == (B, T, 2)
+  np.testing.assert_array_equal(np.asarray(force)[~MASK], 0.0)
+  _assert_all_gradients_nonzero(grads)
+
+  frozen_cfg = _tiny_config('lstm_mfn', frozen=True)
+  features = {'angle': images['angle']}
+  for m in cfg.modalities:
+    bb = estimator.backbone(frozen_cfg, m)
+    assert bb.in_channels == (3 if m == 'shape' else 2 * FLOW_STACK)
+    bb_vars = {c: variables[c][f'{m}_backbone'] for c in ('params', 'batch_stats')}
+    x = images[m].reshape((B * T,) + images[m].shape[2:])
+    features[m] = jax.jit(bb.apply)(bb_vars, x).reshape(B, T, -1)
+  frozen_params = {k: v for k, v in variables['params'].items() if not k.endswith('_backbone')}
+  frozen_force = jax.jit(estimator.build(frozen_cfg).apply)({'params': frozen_params}, features, MASK)
+  np.testing.assert_allclose(frozen_force, force, rtol=1e-4, atol=1e-5)
+
+
+def test_batch_norm_modes_trace():
+  """Running statistics by default even in training; batch statistics (mutable) on request."""
+  cfg = _tiny_config('gru_flow', frozen=False)
+  images = _inputs(cfg, frozen=False)
+  net = estimator.build(cfg)
+  variables = jax.eval_shape(net.init, jax.random.key(0), images, MASK)
+  out = jax.eval_shape(lambda v: net.apply(v, images, MASK, train=True, rngs={'dropout': jax.random.key(0)}),
+                       variables)
+  assert out.shape == (B, T, 2)
+  cfg.backbone.train_batch_norm = True
+  net = estimator.build(cfg)
+  out, updates = jax.eval_shape(
+      lambda v: net.apply(v, images, MASK, train=True, rngs={'dropout': jax.random.key(0)},
+                          mutable=['batch_stats']), variables)
+  assert out.shape == (B, T, 2) and set(updates['batch_stats']) == {'flow_backbone'}
+
+
+def test_count_params_at_paper_size():
+  """Trainable part of lstm_mfn on cached ResNet101 features, against a hand count of its layers."""
+  cfg = estimator.default_model_config('lstm_mfn')
+  cfg.backbone.frozen = True
+  net = estimator.build(cfg)
+  inputs = {'shape': jnp.zeros((1, 3, 2048)), 'flow': jnp.zeros((1, 3, 2048)), 'angle': jnp.zeros((1, 3))}
+  variables = jax.eval_shape(net.init, jax.random.key(0), inputs, jnp.ones((1, 3), bool))
+  lstm = lambda d, h: 4 * h * (d + h + 1)
+  dense = lambda d, h: d * h + h
+  streams = (dense(2048, 2048) + lstm(2049, 512) + lstm(512, 256) + lstm(256, 64)
+             + dense(2048, 1024) + lstm(1024, 256) + lstm(256, 64))
+  c_star = 2 * (64 + 64)
+  fusion = (dense(c_star, 128) + dense(128, c_star) + dense(c_star, 32) + dense(32, 32)
+            + 2 * (dense(c_star + 32, 32) + dense(32, 32)))
+  head = dense(64 + 64 + 32, 2048) + dense(2048, 1024) + dense(1024, 2)
+  assert estimator.count_params(variables) == streams + fusion + head
+
+
+def test_config_errors():
+  def build(name, **changes):
+    cfg = estimator.default_model_config(name)
+    for k, v in changes.items():
+      cfg[k] = v
+    return estimator.build(cfg)
+
+  with pytest.raises(ConfigError, match='model.fusion'):
+    build('lstm_shape', fusion='concat')
+  with pytest.raises(ConfigError, match='model.fusion'):
+    build('lstm_concat', fusion='none')
+  with pytest.raises(ConfigError, match='model.temporal'):
+    build('lstm_mfn', temporal='gru')
+  with pytest.raises(ConfigError, match='model.temporal'):
+    build('lstm_shape', temporal='rnn')
+  with pytest.raises(ConfigError, match='model.modalities'):
+    build('lstm_shape', modalities=('depth',))
+  with pytest.raises(ConfigError, match='model.use_angle'):
+    build('lstm_flow', use_angle=True)
+  with pytest.raises(ConfigError, match='model.flow_layers'):
+    build('gru_flow', flow_layers=())
+  with pytest.raises(ConfigError, match='model.flow_stack'):
+    build('lstm_flow', flow_stack=0)
+  cfg = _tiny_config('lstm_shape', frozen=True)
+  net = estimator.build(cfg)
+  with pytest.raises(ConfigError, match='frozen'):
+    jax.eval_shape(net.init, jax.random.key(0), _inputs(cfg, frozen=False), MASK)
