@@ -4,6 +4,7 @@ import os
 
 os.environ["KERAS_BACKEND"] = "jax"  # before keras is imported anywhere in this process
 
+import functools
 import importlib.util
 import pathlib
 import subprocess
@@ -238,6 +239,14 @@ def _tv_state_dict(depth, rng, width=64, in_channels=3, classes=10) -> dict[str,
 
 def _tv_reference(sd, x_nhwc, depth) -> dict[str, np.ndarray]:
   """torchvision's forward (v1.5, eval mode) written in NCHW / OIHW with torch's (k//2, k//2) padding."""
+  floats = {k: v for k, v in sd.items() if v.dtype == np.float32}
+  out = jax.jit(functools.partial(_tv_forward, depth=depth))(floats, x_nhwc)
+  out = {k: np.asarray(v) for k, v in out.items()}
+  out["features"] = out["stage5"].mean(axis=(1, 2))
+  return out
+
+
+def _tv_forward(sd, x_nhwc, depth):
   kind, blocks = _TV_ARCH[depth]
 
   def conv(x, name, stride):
@@ -271,9 +280,7 @@ def _tv_reference(sd, x_nhwc, depth) -> dict[str, np.ndarray]:
         y = bn(conv(y, f"{p}.conv3", 1), f"{p}.bn3")
       x = relu(y + identity)
     out[f"stage{li + 2}"] = x
-  out = {k: np.asarray(v.transpose(0, 2, 3, 1)) for k, v in out.items()}
-  out["features"] = out["stage5"].mean(axis=(1, 2))
-  return out
+  return {k: v.transpose(0, 2, 3, 1) for k, v in out.items()}
 
 
 @pytest.mark.parametrize("depth", [18, 50, 101])
@@ -291,18 +298,22 @@ def test_torchvision_key_map_accounts_for_every_key(depth):
   np.testing.assert_array_equal(p["bn1"]["scale"], sd["bn1.weight"])
   if depth == 50:
     np.testing.assert_array_equal(s["stage5_block1"]["proj_bn"]["mean"], sd["layer4.0.downsample.1.running_mean"])
-  init = resnet.ResNet(depth=depth, variant="torchvision", width=8).init(jax.random.key(0), jnp.zeros((1, 32, 32, 3)))
+  init = jax.eval_shape(resnet.ResNet(depth=depth, variant="torchvision", width=8).init, jax.random.key(0),
+                        jnp.zeros((1, 32, 32, 3)))
   assert jax.tree.structure(init) == jax.tree.structure(variables)
   jax.tree.map(lambda a, b: np.testing.assert_equal(a.shape, b.shape), init, variables)
 
 
-@pytest.mark.parametrize("depth", [18, 50])
-def test_torchvision_variant_matches_reference_forward(depth):
-  sd = _tv_state_dict(depth, np.random.default_rng(1), width=8)
+def _apply(model, variables, x):
+  return jax.jit(functools.partial(model.apply, return_stages=True))(variables, x)
+
+
+def test_torchvision_variant_matches_reference_forward():
+  """Basic blocks here; bottlenecks in test_two_stream_flow_checkpoint_layout."""
+  sd = _tv_state_dict(18, np.random.default_rng(1), width=8)
   x = np.asarray(resnet.normalize(_images(), "torchvision"))
-  got = resnet.ResNet(depth=depth, variant="torchvision", width=8).apply(
-      convert.from_torchvision(sd, depth), x, return_stages=True)
-  ref = _tv_reference(sd, x, depth)
+  got = _apply(resnet.ResNet(depth=18, variant="torchvision", width=8), convert.from_torchvision(sd, 18), x)
+  ref = _tv_reference(sd, x, 18)
   errors = {k: _rel_err(got[k], ref[k]) for k in ref}
   assert max(errors.values()) <= TOL, errors
 
@@ -317,10 +328,16 @@ def test_two_stream_flow_checkpoint_layout(tmp_path):
   variables, report = convert.from_torchvision(wrapped, 50, with_report=True)
   assert report.ok and "module.fc_custom.weight" in report.ignored
   assert variables["params"]["conv1"]["kernel"].shape == (7, 7, 20, 8)
-  flow = np.random.default_rng(3).integers(0, 256, (2, 64, 64, 20)).astype(np.float32)
+  # Smooth synthetic flow: a ramp in u, a bump in v, over 10 stacked steps (128 = no motion).
+  yy, xx = np.mgrid[0:64, 0:64] / 63.0
+  steps = [np.stack([128 + 60 * (xx - 0.5) * t, 128 + 80 * np.exp(-((yy - 0.5) ** 2) * 8) * t], -1)
+           for t in np.linspace(0.2, 1.0, 10)]
+  flow = np.stack([np.concatenate(steps, -1), np.concatenate(steps[::-1], -1)]).astype(np.float32)
   x = np.asarray(resnet.normalize(flow, "flow"))
-  got = resnet.ResNet(depth=50, variant="torchvision", in_channels=20, width=8).apply(variables, x)
-  np.testing.assert_allclose(got, _tv_reference(sd, x, 50)["features"], rtol=0, atol=TOL * np.abs(got).max())
+  got = _apply(resnet.ResNet(depth=50, variant="torchvision", in_channels=20, width=8), variables, x)
+  ref = _tv_reference(sd, x, 50)
+  errors = {k: _rel_err(got[k], ref[k]) for k in ref}
+  assert max(errors.values()) <= TOL, errors
 
   path = tmp_path / "flow.safetensors"
   save_file(renamed, str(path))
@@ -392,8 +409,7 @@ def test_torchvision_matches_torch_reference(tmp_path):
 
 
 def test_inflate_conv1_averages_rgb_filters():
-  v = resnet.ResNet(depth=18, variant="torchvision", width=4).init(jax.random.key(0), jnp.zeros((1, 32, 32, 3)))
-  v = jax.tree.map(np.asarray, v)
+  v = convert.from_torchvision(_tv_state_dict(18, np.random.default_rng(5), width=4), 18)
   inflated = convert.inflate_conv1(v, 20)
   k3, k20 = v["params"]["conv1"]["kernel"], inflated["params"]["conv1"]["kernel"]
   assert k20.shape == (7, 7, 20, 4) and v["params"]["conv1"]["kernel"].shape == (7, 7, 3, 4)
@@ -404,6 +420,6 @@ def test_inflate_conv1_averages_rgb_filters():
   g = np.random.default_rng(0).normal(size=(1, 32, 32, 1)).astype(np.float32)
   net3 = resnet.ResNet(depth=18, variant="torchvision", width=4)
   net20 = resnet.ResNet(depth=18, variant="torchvision", width=4, in_channels=20)
-  out20 = net20.apply(inflated, np.repeat(g, 20, -1), return_stages=True)["stem"]
-  out3 = net3.apply(v, np.repeat(g * 20 / 3, 3, -1), return_stages=True)["stem"]
+  out20 = _apply(net20, inflated, np.repeat(g, 20, -1))["stage5"]
+  out3 = _apply(net3, v, np.repeat(g * 20 / 3, 3, -1))["stage5"]
   np.testing.assert_allclose(out20, out3, rtol=1e-4, atol=1e-4)
