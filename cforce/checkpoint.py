@@ -1,0 +1,168 @@
+"""Checkpoints of a training run: Orbax `CheckpointManager`s behind one small class.
+
+Layout under the run directory DIR:
+  DIR/config.json              the run's config (written before the first checkpoint)
+  DIR/checkpoints/latest/<step>/  the last `keep` epochs' training states (resume from here)
+  DIR/checkpoints/best/<step>/    the state with the lowest validation MAE so far (one kept)
+
+A state is any pytree of arrays (the trainer's is {'params', 'opt_state', 'step', ...}); it is saved with
+`ocp.args.StandardSave` and restored with `ocp.args.StandardRestore` against a template of the same
+structure. Restoring into a template whose parameter tree differs (another network, other sizes) raises
+`CheckpointError` naming the first differing parameter.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+
+from cforce.errors import CheckpointError, ConfigError
+
+CONFIG_FILE = 'config.json'
+
+
+def save_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict) -> pathlib.Path:
+  """Writes DIR/config.json atomically; returns its path."""
+  path = pathlib.Path(workdir) / CONFIG_FILE
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(path.name + '.tmp')
+  tmp.write_text(config.to_json_best_effort(indent=2, sort_keys=True) + '\n')
+  os.replace(tmp, path)
+  return path
+
+
+def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
+  """The config saved by `save_config` (lists come back as tuples, as the experiment files write them)."""
+  path = pathlib.Path(workdir) / CONFIG_FILE
+  if not path.is_file():
+    raise ConfigError(f'{path}: no saved config (is {workdir} a training run directory?)')
+  try:
+    raw = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ConfigError(f'{path}: not valid JSON ({e.msg} at line {e.lineno})') from None
+
+  def to_tuples(x):
+    if isinstance(x, dict):
+      return {k: to_tuples(v) for k, v in x.items()}
+    if isinstance(x, list):
+      return tuple(to_tuples(v) for v in x)
+    return x
+
+  return ml_collections.ConfigDict(to_tuples(raw))
+
+
+def _path_str(path) -> str:
+  parts = []
+  for k in path:
+    for attr in ('key', 'name', 'idx'):
+      if hasattr(k, attr):
+        parts.append(str(getattr(k, attr)))
+        break
+  return '/'.join(parts)
+
+
+def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
+  leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+  return {_path_str(p): tuple(getattr(v, 'shape', np.shape(v))) for p, v in leaves}
+
+
+def check_same_tree(saved, expected, where: str) -> None:
+  """Raises CheckpointError when two parameter trees differ in a path or a shape."""
+  a, b = _leaf_shapes(saved), _leaf_shapes(expected)
+  missing = sorted(set(b) - set(a))
+  extra = sorted(set(a) - set(b))
+  if missing or extra:
+    what = (f'lacks parameter {missing[0]}' if missing else f'has unexpected parameter {extra[0]}')
+    raise CheckpointError(f'{where}: checkpoint {what} ({len(missing)} missing, {len(extra)} unexpected) '
+                          '— it was written by another model')
+  for k in sorted(b):
+    if a[k] != b[k]:
+      raise CheckpointError(f'{where}: parameter {k} has shape {a[k]} in the checkpoint but {b[k]} in '
+                            'the model — it was written by another model')
+
+
+class Checkpoints:
+  """Latest-N and best-by-validation-MAE checkpoints of one run directory."""
+
+  def __init__(self, workdir: str | os.PathLike, keep: int = 3):
+    root = pathlib.Path(workdir).absolute() / 'checkpoints'
+    self.latest_dir = root / 'latest'
+    self.best_dir = root / 'best'
+    opts = dict(create=True, enable_async_checkpointing=False)
+    # The handler is named up front so a fresh manager can read metadata before any save/restore.
+    self._latest = ocp.CheckpointManager(
+        self.latest_dir, options=ocp.CheckpointManagerOptions(max_to_keep=max(1, keep), **opts),
+        item_handlers=ocp.StandardCheckpointHandler())
+    self._best = ocp.CheckpointManager(
+        self.best_dir, options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts),
+        item_handlers=ocp.StandardCheckpointHandler())
+
+  def latest_step(self) -> int | None:
+    return self._latest.latest_step()
+
+  def best_step(self) -> int | None:
+    return self._best.latest_step()
+
+  def all_steps(self) -> list[int]:
+    return sorted(set(self._latest.all_steps()) | set(self._best.all_steps()))
+
+  def save(self, step: int, state: Any, *, metrics: dict | None = None, is_best: bool = False) -> None:
+    """Saves `state` as the latest checkpoint at `step` (and as the best one when `is_best`)."""
+    self._latest.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
+    if is_best:
+      self._best.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
+    self._latest.wait_until_finished()
+    self._best.wait_until_finished()
+
+  def _manager_for(self, which: str | int) -> tuple[ocp.CheckpointManager, int]:
+    if which == 'latest':
+      step, mgr = self.latest_step(), self._latest
+    elif which == 'best':
+      step, mgr = self.best_step(), self._best
+    else:
+      try:
+        step = int(which)
+      except ValueError:
+        raise CheckpointError(f"checkpoint {which!r} is not 'best', 'latest' or a step number") from None
+      if step in self._latest.all_steps():
+        mgr = self._latest
+      elif step in self._best.all_steps():
+        mgr = self._best
+      else:
+        raise CheckpointError(f'{self.latest_dir.parent}: no checkpoint at step {step} '
+                              f'(have {self.all_steps()})')
+    if step is None:
+      raise CheckpointError(f'{mgr.directory}: no {which} checkpoint')
+    return mgr, step
+
+  def restore(self, template: Any, which: str | int = 'latest') -> tuple[Any, int]:
+    """Restores into `template`'s structure (arrays or ShapeDtypeStructs); returns (state, step)."""
+    mgr, step = self._manager_for(which)
+    where = f'{mgr.directory}/{step}'
+    saved = mgr.item_metadata(step)
+    saved = getattr(saved, 'tree', saved)
+    if isinstance(template, dict) and 'params' in template:
+      if not isinstance(saved, dict) or 'params' not in saved:
+        raise CheckpointError(f'{where}: checkpoint holds no params')
+      check_same_tree(saved['params'], template['params'], where)
+    try:
+      state = mgr.restore(step, args=ocp.args.StandardRestore(template))
+    except ValueError as e:
+      raise CheckpointError(f'{where}: cannot restore ({str(e).splitlines()[0]})') from None
+    return state, step
+
+  def restore_raw(self, which: str | int = 'best') -> tuple[Any, int]:
+    """Restores a checkpoint as saved (NumPy leaves), without a template; returns (state, step)."""
+    mgr, step = self._manager_for(which)
+    return mgr.restore(step, args=ocp.args.StandardRestore(None)), step
+
+  def close(self) -> None:
+    self._latest.close()
+    self._best.close()

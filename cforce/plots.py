@@ -1,0 +1,92 @@
+"""Figures of the paper's evaluation (Figs 6–9), drawn with matplotlib's Agg backend into PNG files.
+
+Forces are in newtons; X is the tangential and Z the normal axis. Every function writes one file
+atomically (temp name, then rename) and returns its path.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top,wrong-import-position
+import numpy as np  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+AXIS_LABELS = ('X', 'Z')
+
+
+def _save(fig, path: str | os.PathLike) -> pathlib.Path:
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name('.tmp-' + path.name)
+  fig.savefig(tmp, dpi=120, format='png')
+  plt.close(fig)
+  os.replace(tmp, path)
+  return path
+
+
+def force_over_time(path: str | os.PathLike, t: np.ndarray, measured: np.ndarray,
+                    predicted: np.ndarray, title: str) -> pathlib.Path:
+  """Figs 6–7: predicted vs measured force of one sequence, one subplot per axis.
+
+  Args:
+    t: (T,) frame times, s. measured, predicted: (T, 2) force, N.
+  """
+  fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+  for i, ax in enumerate(axes):
+    ax.plot(t, measured[:, i], color='k', lw=1.2, label='measured')
+    ax.plot(t, predicted[:, i], color='tab:red', lw=1.0, ls='--', label='predicted')
+    ax.set_ylabel(f'F{AXIS_LABELS[i].lower()} (N)')
+    ax.grid(alpha=0.3)
+  axes[0].legend(loc='best', fontsize=8)
+  axes[0].set_title(title)
+  axes[-1].set_xlabel('time (s)')
+  fig.tight_layout()
+  return _save(fig, path)
+
+
+def error_histogram(path: str | os.PathLike, errors: np.ndarray, bins: int = 50) -> pathlib.Path:
+  """Fig 9: histogram (as density) and a Gaussian-kernel density of the signed error per axis.
+
+  Args:
+    errors: (N, 2) predicted − measured force, N.
+  """
+  fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+  for i, ax in enumerate(axes):
+    e = np.asarray(errors[:, i], np.float64)
+    ax.hist(e, bins=bins, density=True, color='tab:blue', alpha=0.5, label='histogram')
+    grid = np.linspace(e.min(), e.max(), 256) if e.max() > e.min() else np.array([e.min()])
+    ax.plot(grid, _kde(e, grid), color='tab:blue', lw=1.5, label='density')
+    ax.axvline(e.mean(), color='tab:red', lw=1, label=f'mean {e.mean():.4f} N')
+    ax.axvline(np.median(e), color='tab:green', lw=1, ls='--', label=f'median {np.median(e):.4f} N')
+    ax.set_xlabel(f'error {AXIS_LABELS[i]} (N)')
+    ax.set_ylabel('density')
+    ax.legend(fontsize=7)
+  fig.tight_layout()
+  return _save(fig, path)
+
+
+def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+  """Gaussian kernel density of samples x at `grid`, Scott's bandwidth."""
+  sd = x.std()
+  h = 1.06 * sd * len(x) ** (-1 / 5) if sd > 0 else 1.0
+  if len(x) > 20000:  # the density is a visual aid; a strided subsample keeps it O(20000·256)
+    x = np.sort(x)[::len(x) // 20000 + 1]
+  z = (grid[:, None] - x[None, :]) / h
+  return np.exp(-0.5 * z * z).sum(1) / (len(x) * h * np.sqrt(2 * np.pi))
+
+
+def error_boxplot(path: str | os.PathLike, abs_errors: Mapping[str, np.ndarray]) -> pathlib.Path:
+  """Fig 8: box plot of |error| (both axes pooled, N) of several networks, whiskers at 1.5 IQR."""
+  names: Sequence[str] = list(abs_errors)
+  fig, ax = plt.subplots(figsize=(1.6 * len(names) + 2.5, 4))
+  ax.boxplot([np.ravel(abs_errors[n]) for n in names], flierprops={'markersize': 2})
+  ax.set_xticks(range(1, len(names) + 1), names, rotation=20, ha='right', fontsize=8)
+  ax.set_ylabel('|error| (N)')
+  ax.grid(axis='y', alpha=0.3)
+  fig.tight_layout()
+  return _save(fig, path)

@@ -1,0 +1,11 @@
+"""Table III: transformer_flow — optical-flow stream only.
+
+The paper's layer sizes, loss and learning rate (cforce.configs.TABLE_III); ResNet101 backbones,
+frozen (cached features). Train: python -m cforce.train --config experiments/transformer_flow.py --workdir runs/transformer_flow
+"""
+
+from cforce import configs
+
+
+def get_config():
+  return configs.base('transformer_flow')

@@ -1,0 +1,146 @@
+"""cforce.train: a real step, a short run with checkpoint resume, NaN stop, CLI errors.
+
+The runs use experiments/tiny.py (a width-4 ResNet18 at 16 px, frozen → cached features) on a tiny
+written dataset (tests/tinydata.py); XLA compilations persist in a per-session cache so the several
+short runs compile each step once.
+"""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tinydata
+from cforce import checkpoint
+from cforce import train
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'experiments'))
+import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+
+@pytest.fixture(scope='module')
+def data_dir(tmp_path_factory):
+  cache = tmp_path_factory.mktemp('jaxcache')
+  jax.config.update('jax_compilation_cache_dir', str(cache))
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
+  return tinydata.write_tiny_dataset(tmp_path_factory.mktemp('tiny') / 'prepared')
+
+
+def _config(data_dir, epochs=2, network='lstm_shape'):
+  c = tiny.get_config(network)
+  c.data.dir = str(data_dir)
+  c.data.pad_multiple = 40  # every tiny sequence fits one padded length: one compiled shape
+  c.train.epochs = epochs
+  c.train.evaluate = False
+  return c
+
+
+def _leaves(tree):
+  return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_train_step_lowers_the_loss(data_dir):
+  config = train.resolve_config(_config(data_dir))
+  data = train.load_data(config)
+  model, tx = train.build_model(config), train.make_optimizer(config)
+  _, it = train.batches_of(data, data.split.train[:2], config)
+  batch = next(it)
+  state = train.init_state(config, model, tx, batch)
+  step = jax.jit(train.make_train_step(model, tx, config), donate_argnums=0)
+  first = None
+  for _ in range(15):
+    state, loss = step(state, batch, jnp.float32(10.0), jnp.float32(2.75))
+    first = float(loss) if first is None else first
+  assert int(state['step']) == 15
+  assert float(loss) < 0.7 * first
+
+
+def test_run_resume_identical(data_dir, tmp_path):
+  config = _config(data_dir, epochs=2)
+  straight, _ = train.train(train.resolve_config(config), tmp_path / 'straight')
+  log = [json.loads(l) for l in (tmp_path / 'straight' / 'metrics.jsonl').read_text().splitlines()]
+  assert [r['epoch'] for r in log] == [1, 2]
+  assert log[-1]['train_loss'] < log[0]['train_loss']
+  assert (tmp_path / 'straight' / 'config.json').is_file()
+  assert list((tmp_path / 'straight' / 'tensorboard').glob('events.out.tfevents.*'))
+
+  # The same run interrupted after one epoch, then the same command again.
+  first, _ = train.train(train.resolve_config(_config(data_dir, epochs=1)), tmp_path / 'resumed')
+  saved_step = int(first['step'])
+  ckpts = checkpoint.Checkpoints(tmp_path / 'resumed')
+  assert ckpts.latest_step() == saved_step and ckpts.best_step() == saved_step
+  restored, step = ckpts.restore(first, 'latest')
+  ckpts.close()
+  assert step == saved_step
+  for a, b in zip(_leaves(restored['params']), _leaves(first['params'])):
+    np.testing.assert_array_equal(a, b)
+  resumed, _ = train.train(train.resolve_config(config), tmp_path / 'resumed')
+  assert int(resumed['step']) == int(straight['step']) == 2 * saved_step
+  for a, b in zip(_leaves(resumed['params']), _leaves(straight['params'])):
+    np.testing.assert_array_equal(a, b)
+  log2 = [json.loads(l) for l in (tmp_path / 'resumed' / 'metrics.jsonl').read_text().splitlines()]
+  assert [r['step'] for r in log2] == [r['step'] for r in log]
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsys, monkeypatch):
+  monkeypatch.setenv('CFORCE_JAX_CACHE', jax.config.jax_compilation_cache_dir)
+  workdir = tmp_path / 'run'
+  state, _ = train.train(train.resolve_config(_config(data_dir, epochs=1)), workdir)
+  good = _leaves(state['params'])
+  args = ['cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_shape'),
+          '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
+          '--config.train.epochs=2', '--config.loss.alpha=nan']
+  capsys.readouterr()
+  assert train.main(args) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err[-1].startswith('cforce: error: ') and 'loss is nan' in err[-1]
+  assert f'last good checkpoint is step {int(state["step"])}' in err[-1]
+  ckpts = checkpoint.Checkpoints(workdir)
+  assert ckpts.latest_step() == int(state['step'])
+  raw, _ = ckpts.restore_raw('latest')
+  ckpts.close()
+  for a, b in zip(_leaves(raw['params']), good):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_checkpoint_from_another_model_is_refused(data_dir, tmp_path):
+  from cforce.errors import CheckpointError
+  workdir = tmp_path / 'run'
+  train.train(train.resolve_config(_config(data_dir, epochs=1)), workdir)
+  other = _config(data_dir, epochs=2)
+  other.model.head = (12, 8)
+  with pytest.raises(CheckpointError, match='another model'):
+    train.train(train.resolve_config(other), workdir)
+
+
+def test_unknown_config_key_is_one_line_exit_2(tmp_path):
+  cmd = [sys.executable, '-m', 'cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py'),
+         '--workdir', str(tmp_path / 'w'), '--config.loss.alpah=3']
+  p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
+  assert p.returncode == 2
+  lines = p.stderr.strip().splitlines()
+  assert len(lines) == 1, p.stderr
+  assert lines[0].startswith('cforce: error: --config.loss.alpah') and 'alpha' in lines[0]
+  assert not (tmp_path / 'w').exists()
+
+
+def test_paper_configs_read_like_table_iii():
+  from cforce import configs
+  from cforce.models import estimator
+  for name in estimator.NETWORKS:
+    sys.modules.pop(name, None)
+    c = __import__(name).get_config()
+    loss, lr = configs.TABLE_III[name]
+    assert c.model.name == name and c.optim.learning_rate == lr
+    assert c.loss.kind == 'mae' and c.loss.alpha == (10.0 if loss == 'mae+msle' else 0.0)
+    assert c.loss.beta == 2.75 and c.optim.b1 == 0.9 and c.optim.b2 == 0.999
+    assert c.model.backbone.depth == 101
+  mfn = __import__('lstm_mfn').get_config()
+  assert mfn.model.shape_layers == (512, 256, 64) and mfn.model.flow_layers == (256, 64)
+  assert mfn.model.mfn.d_attention == 128 and mfn.model.mfn.d_mem == 32

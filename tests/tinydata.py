@@ -1,0 +1,42 @@
+"""A tiny prepared dataset for the training tests, written with cforce.data.dataset (no simulator).
+
+Each sequence shows a bright bar whose height follows a sinusoid s(t); the force is a linear function
+of s(t) and the tip angle is 20·s(t) degrees, so a model can learn it from either modality.
+"""
+
+import pathlib
+
+import numpy as np
+
+from cforce.data import dataset
+
+
+def tiny_examples(num: int = 12, size: int = 16, seed: int = 0) -> list[dict]:
+  rng = np.random.default_rng(seed)
+  out = []
+  for i in range(num):
+    t = int(rng.integers(10, 34))
+    amp, freq = float(rng.uniform(1, 12)), float(rng.uniform(0.2, 1.0))
+    times = np.arange(t, dtype=np.float32) * 0.1
+    s = np.sin(2 * np.pi * freq * times + rng.uniform(0, 6)) * amp / 12
+    shape = np.zeros((t, size, size, 3), np.uint8)
+    rows = np.clip(np.round((s + 1) / 2 * (size - 4)).astype(int), 0, size - 4)
+    for k, r in enumerate(rows):
+      shape[k, r:r + 3, 2:size - 2] = 200
+    flow = np.full((t, size, size, 2), 128, np.uint8)
+    flow[1:, ..., 1] = np.clip(128 + 40 * np.diff(s)[:, None, None], 0, 255).astype(np.uint8)
+    force = np.stack([0.05 * s, -0.1 * s - 0.05], 1).astype(np.float32)
+    out.append({
+        'shape': shape, 'flow': flow, 'angle': (20 * s).astype(np.float32), 'force': force,
+        'frame_times': times, 'length': np.int32(t), 'amplitude_mm': np.float32(amp),
+        'frequency_hz': np.float32(freq), 'tissue_angle_deg': np.float32(rng.uniform(-37, -10)),
+        'name': f'seq{i:03d}',
+    })
+  return out
+
+
+def write_tiny_dataset(data_dir: pathlib.Path, num: int = 12, size: int = 16, seed: int = 0) -> pathlib.Path:
+  examples = tiny_examples(num, size, seed)
+  meta = {'image_size': size, 'flow_stack': 2, 'flow_bound': 20.0, 'num_sequences': num}
+  dataset.write(data_dir, image_size=size, metadata=meta, examples=lambda: iter(examples), progress=False)
+  return data_dir
