@@ -1,0 +1,185 @@
+"""Binary morphology with rectangular structuring elements, in pure JAX.
+
+Semantics follow OpenCV (`cv2.dilate`, `cv2.erode`, `cv2.morphologyEx` with `cv2.MORPH_RECT`), so results
+are bit-equal to it:
+
+* A rectangle of `size = (height, width)` with `anchor = (ay, ax)` (default: `(height // 2, width // 2)`,
+  OpenCV's `(-1, -1)`) covers the offsets `dy in [-ay, height - 1 - ay]`, `dx in [-ax, width - 1 - ax]`.
+* `dilate(x)[y, x] = max over offsets of x[y + dy, x + dx]` and `erode` the same with min. Like OpenCV the
+  element is *not* reflected, and `close = erode(dilate(x))`, `open = dilate(erode(x))` with the same anchor.
+* Pixels outside the image never contribute (OpenCV's default border value): they count as False for
+  dilation and as True for erosion.
+
+A large rectangle is never applied as one window. It is decomposed (the structuring-element
+decomposition of van den Boomgaard & van Balen, 1992): a rectangle is a line along y followed by a line
+along x, and a line of length L is a chain of about log2(L) two-point elements {0, r} with r = 1, 2, 4, ...
+Each step is the max (min) of two shifted views, so the cost per pixel grows with log2(L) instead of L.
+The input is padded once by the whole element's extent and every step runs in "valid" mode, which makes
+the chain equal to the single large window, border included.
+
+All arrays are `(H, W)` (or with leading batch axes, `(..., H, W)`) bool unless stated otherwise.
+"""
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def _resolve(size: tuple[int, int], anchor: tuple[int, int] | None) -> tuple[int, int, int, int]:
+  height, width = int(size[0]), int(size[1])
+  if height < 1 or width < 1:
+    raise ValueError(f'structuring element size must be positive, got {size}')
+  ay, ax = (height // 2, width // 2) if anchor is None else (int(anchor[0]), int(anchor[1]))
+  if not (0 <= ay < height and 0 <= ax < width):
+    raise ValueError(f'anchor {anchor} lies outside a {height}x{width} element')
+  return height, width, ay, ax
+
+
+def line_steps(length: int) -> tuple[int, ...]:
+  """Two-point decomposition of a line of `length` pixels.
+
+  Returns the shifts `r_k` such that the chain of elements {0, r_1}, {0, r_2}, ... equals the line
+  {0, ..., length - 1}: powers of two 1, 2, 4, ... followed by one remainder step, all summing to
+  `length - 1`. Empty for `length == 1`.
+  """
+  steps = []
+  covered = 1  # the chain so far equals {0, ..., covered - 1}
+  while covered < length:
+    r = min(covered, length - covered)  # {0..c-1} + {0, r} = {0..c-1+r} while r <= c
+    steps.append(r)
+    covered += r
+  return tuple(steps)
+
+
+def _line(x: jax.Array, length: int, axis: int, op: Callable) -> jax.Array:
+  """Valid-mode reduction over a window of `length` along `axis` (shrinks that axis by length - 1)."""
+  for r in line_steps(length):
+    n = x.shape[axis]
+    a = jax.lax.slice_in_dim(x, 0, n - r, axis=axis)
+    b = jax.lax.slice_in_dim(x, r, n, axis=axis)
+    x = op(a, b)
+  return x
+
+
+def _rect(x: jax.Array, size, anchor, dilation: bool) -> jax.Array:
+  height, width, ay, ax = _resolve(size, anchor)
+  x = jnp.asarray(x, bool)
+  pad = [(0, 0)] * (x.ndim - 2) + [(ay, height - 1 - ay), (ax, width - 1 - ax)]
+  # Outside pixels are the identity of the reduction: they never win a max (min).
+  x = jnp.pad(x, pad, constant_values=not dilation)
+  op = jnp.logical_or if dilation else jnp.logical_and
+  x = _line(x, height, x.ndim - 2, op)
+  return _line(x, width, x.ndim - 1, op)
+
+
+def dilate(x: jax.Array, size: tuple[int, int], anchor: tuple[int, int] | None = None) -> jax.Array:
+  """Dilation of a bool (..., H, W) mask by a `size = (height, width)` rectangle (OpenCV semantics)."""
+  return _rect(x, size, anchor, dilation=True)
+
+
+def erode(x: jax.Array, size: tuple[int, int], anchor: tuple[int, int] | None = None) -> jax.Array:
+  """Erosion of a bool (..., H, W) mask by a `size = (height, width)` rectangle (OpenCV semantics)."""
+  return _rect(x, size, anchor, dilation=False)
+
+
+def opening(x: jax.Array, size: tuple[int, int], anchor: tuple[int, int] | None = None) -> jax.Array:
+  """Opening = dilate(erode(x)): keeps the parts of the mask the rectangle fits into."""
+  return dilate(erode(x, size, anchor), size, anchor)
+
+
+def closing(x: jax.Array, size: tuple[int, int], anchor: tuple[int, int] | None = None) -> jax.Array:
+  """Closing = erode(dilate(x)): fills holes and gaps smaller than the rectangle."""
+  return erode(dilate(x, size, anchor), size, anchor)
+
+
+def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 8) -> jax.Array:
+  """Morphological reconstruction by dilation of `marker` under `mask`, 8-connected.
+
+  Repeats `marker = dilate3x3(marker) & mask` until nothing changes (a `lax.while_loop`); the result is
+  the union of the 8-connected components of `mask` that hold a marker pixel. `steps_per_check`
+  geodesic dilations run between two convergence tests to amortise the test.
+
+  Args:
+    marker: (H, W) bool; only its pixels inside `mask` matter.
+    mask: (H, W) bool.
+    steps_per_check: geodesic dilations per loop iteration (static).
+  Returns:
+    (H, W) bool, a subset of `mask`.
+  """
+  mask = jnp.asarray(mask, bool)
+  marker = jnp.asarray(marker, bool) & mask
+
+  def grow(m):
+    for _ in range(steps_per_check):
+      m = dilate(m, (3, 3)) & mask
+    return m
+
+  def cond(carry):
+    prev, cur = carry
+    return jnp.any(prev != cur)
+
+  def body(carry):
+    _, cur = carry
+    return cur, grow(cur)
+
+  _, out = jax.lax.while_loop(cond, body, (marker, grow(marker)))
+  return out
+
+
+def border(shape: tuple[int, int]) -> jax.Array:
+  """(H, W) bool mask of the image's outermost rows and columns."""
+  b = jnp.zeros(shape, bool)
+  return b.at[0].set(True).at[-1].set(True).at[:, 0].set(True).at[:, -1].set(True)
+
+
+def clear_border(x: jax.Array) -> jax.Array:
+  """Removes the 8-connected components of a bool (H, W) mask that touch the image border.
+
+  Same result as `skimage.segmentation.clear_border` (with `buffer_size=0`) and MATLAB's
+  `imclearborder` on binary images: the border-touching components are found by reconstruction by
+  dilation from the border pixels of the mask.
+  """
+  x = jnp.asarray(x, bool)
+  return x & ~reconstruct(x & border(x.shape), x)
+
+
+def label(x: jax.Array, max_iterations: int | None = None) -> jax.Array:
+  """8-connected component labels of a bool (H, W) mask.
+
+  Every pixel of a component gets the smallest flat index (y * W + x) of its pixels; background pixels
+  get `H * W`. Iterates a 3x3 min-filter restricted to the mask, plus pointer jumping through the label
+  image (label <- label[label]) so long components converge in far fewer steps than their length.
+
+  Args:
+    x: (H, W) bool.
+    max_iterations: optional bound on loop iterations (None: until stable).
+  Returns:
+    (H, W) int32 labels.
+  """
+  x = jnp.asarray(x, bool)
+  h, w = x.shape
+  none = h * w
+  lab = jnp.where(x, jnp.arange(h * w, dtype=jnp.int32).reshape(h, w), none)
+
+  def min3x3(a):
+    p = jnp.pad(a, 1, constant_values=none)
+    p = jnp.minimum(jnp.minimum(p[:-2], p[1:-1]), p[2:])
+    return jnp.minimum(jnp.minimum(p[:, :-2], p[:, 1:-1]), p[:, 2:])
+
+  def step(a):
+    a = jnp.where(x, min3x3(a), none)
+    flat = jnp.append(a.reshape(-1), none)
+    return flat[a.reshape(-1)].reshape(h, w)  # a label is a pixel of the same component: jump to its label
+
+  def cond(carry):
+    i, prev, cur = carry
+    ok = jnp.any(prev != cur)
+    return ok if max_iterations is None else ok & (i < max_iterations)
+
+  def body(carry):
+    i, _, cur = carry
+    return i + 1, cur, step(cur)
+
+  _, _, out = jax.lax.while_loop(cond, body, (0, lab, step(lab)))
+  return out
