@@ -141,7 +141,8 @@ def test_warp_matches_opencv_remap_inside_the_frame():
   img = texture((40, 50), seed=4)
   u1 = rng.uniform(-3, 3, img.shape).astype(np.float32)
   u2 = rng.uniform(-3, 3, img.shape).astype(np.float32)
-  ours = np.asarray(tvl1._warp_bicubic(jnp.asarray(img)[..., None], jnp.asarray(u1), jnp.asarray(u2)))[0]
+  flat = tvl1._pad_for_warp(jnp.asarray(img)[None])
+  ours = np.asarray(tvl1._warp_bicubic(flat, jnp.asarray(u1), jnp.asarray(u2)))[0]
   yy, xx = np.mgrid[0:40, 0:50].astype(np.float32)
   theirs = cv2.remap(img, xx + u1, yy + u2, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT)
   inner = (slice(6, -6), slice(6, -6))

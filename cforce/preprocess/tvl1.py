@@ -100,28 +100,53 @@ def _cubic_weights(t: jax.Array) -> list[jax.Array]:
   return [w0, w1, w2, 1 - w0 - w1 - w2]
 
 
-def _warp_bicubic(stack: jax.Array, u1: jax.Array, u2: jax.Array) -> jax.Array:
-  """Samples (H, W, C) `stack` at (x + u1, y + u2) bicubically, 0 outside the frame -> (C, H, W)."""
-  h, w, c = stack.shape
+_WARP_PAD = 4  # zero border wide enough that a clamped 4×4 window lies wholly in it
+
+
+def _pad_for_warp(planes: jax.Array) -> jax.Array:
+  """(C, H, W) -> (C, (H + 8) * (W + 8)): zero-bordered, flattened planes for `_warp_bicubic`."""
+  c = planes.shape[0]
+  return jnp.pad(planes, ((0, 0), (_WARP_PAD, _WARP_PAD), (_WARP_PAD, _WARP_PAD))).reshape(c, -1)
+
+
+def _warp_bicubic(flat: jax.Array, u1: jax.Array, u2: jax.Array) -> jax.Array:
+  """Samples planes at (x + u1, y + u2) bicubically, 0 outside the frame.
+
+  Args:
+    flat: (C, (H + 8) * (W + 8)) planes from `_pad_for_warp`.
+    u1, u2: (H, W) displacement in x and y, px.
+  Returns:
+    (C, H, W) float32.
+  """
+  h, w = u1.shape
+  wp = w + 2 * _WARP_PAD
   mx = jnp.arange(w, dtype=jnp.float32)[None, :] + u1
   my = jnp.arange(h, dtype=jnp.float32)[:, None] + u2
   x0, y0 = jnp.floor(mx), jnp.floor(my)
   wx, wy = _cubic_weights(mx - x0), _cubic_weights(my - y0)
-  x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-  flat = stack.reshape(h * w, c)
-  out = jnp.zeros((h, w, c), jnp.float32)
-  for j in range(4):
-    yj = y0 + (j - 1)
-    row = jnp.clip(yj, 0, h - 1) * w
-    oky = (yj >= 0) & (yj < h)
-    acc = jnp.zeros((h, w, c), jnp.float32)
-    for i in range(4):
-      xi = x0 + (i - 1)
-      idx = row + jnp.clip(xi, 0, w - 1)
-      ok = oky & (xi >= 0) & (xi < w)
-      acc = acc + jnp.where(ok, wx[i], 0)[..., None] * jnp.take(flat, idx, axis=0, mode='clip')
-    out = out + wy[j][..., None] * acc
-  return jnp.moveaxis(out, -1, 0)
+  # A window starting at x0 - 1 <= -4 or x0 - 1 >= W lies outside the frame: clamping it there keeps
+  # it in the zero border, so no tap needs a mask.
+  x0 = jnp.clip(x0.astype(jnp.int32), -3, w + 1) + (_WARP_PAD - 1)
+  y0 = jnp.clip(y0.astype(jnp.int32), -3, h + 1) + (_WARP_PAD - 1)
+  base = y0 * wp + x0
+
+  def plane(c):
+    out = 0
+    for j in range(4):
+      row = 0
+      for i in range(4):
+        row = row + wx[i] * flat[c].at[base + (j * wp + i)].get(mode='promise_in_bounds')
+      out = out + wy[j] * row
+    return out
+
+  def planes():
+    return jnp.stack([plane(c) for c in range(flat.shape[0])])
+
+  # XLA inlines the 16-tap sums into every consumer (and drops optimization barriers), which makes
+  # the per-warp set-up several times slower; a conditional's result is always materialised. The
+  # predicate is false only for a NaN flow, whose warp is NaN anyway.
+  return jax.lax.cond(u1[0, 0] == u1[0, 0], planes,
+                      lambda: jnp.full((flat.shape[0], h, w), jnp.nan, jnp.float32))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -134,16 +159,21 @@ def _centered_gradient(img: jax.Array) -> tuple[jax.Array, jax.Array]:
   return 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
 
 
-def _forward_gradient(u: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Forward differences, zero on the last column / row."""
-  ux = jnp.pad(u[:, 1:] - u[:, :-1], ((0, 0), (0, 1)))
-  uy = jnp.pad(u[1:, :] - u[:-1, :], ((0, 1), (0, 0)))
-  return ux, uy
+def _pad(a: jax.Array, top: int = 0, bottom: int = 0, left: int = 0, right: int = 0) -> jax.Array:
+  """Zero-pads the last two axes of (..., H, W)."""
+  cfg = [(0, 0, 0)] * (a.ndim - 2) + [(top, bottom, 0), (left, right, 0)]
+  return jax.lax.pad(a, jnp.zeros((), a.dtype), cfg)
+
+
+# The dual variables live on the edges between pixels: px on (H, W - 1), py on (H - 1, W). OpenCV keeps
+# them on (H, W), but its forward differences are 0 on the last column / row, so those entries stay 0;
+# dropping them lets the divergence read zero-padded copies and the dual step read plain slices, which
+# XLA fuses into a few passes over memory.
 
 
 def _divergence(px: jax.Array, py: jax.Array) -> jax.Array:
-  """Backward-difference divergence, the negative adjoint of `_forward_gradient`."""
-  return px - jnp.pad(px[:, :-1], ((0, 0), (1, 0))) + py - jnp.pad(py[:-1, :], ((1, 0), (0, 0)))
+  """Backward-difference divergence (..., H, W) of px (..., H, W - 1), py (..., H - 1, W)."""
+  return _pad(px, right=1) - _pad(px, left=1) + _pad(py, bottom=1) - _pad(py, top=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -201,20 +231,23 @@ def _median_network(n: int) -> tuple[tuple[int, int, bool, bool], ...]:
 
 
 def _median_filter(u: jax.Array, ksize: int) -> jax.Array:
-  """ksize × ksize median of (H, W) float32, border replicated (as cv2.medianBlur)."""
+  """ksize × ksize median over the last two axes of (..., H, W) float32, border replicated (cv2.medianBlur)."""
   r = ksize // 2
-  h, w = u.shape
-  p = jnp.pad(u, r, mode='edge')
-  vals = [p[dy:dy + h, dx:dx + w] for dy in range(ksize) for dx in range(ksize)]
+  h, w = u.shape[-2:]
+  p = jnp.pad(u, [(0, 0)] * (u.ndim - 2) + [(r, r), (r, r)], mode='edge')
+  vals = [p[..., dy:dy + h, dx:dx + w] for dy in range(ksize) for dx in range(ksize)]
   n = len(vals)
   vals += [None] * ((1 << (n - 1).bit_length()) - n)
+  # Compare-and-select rather than jnp.minimum / maximum: XLA's NaN-propagating min / max cost
+  # several instructions each, a select one (flows are finite).
   for i, j, need_min, need_max in _median_network(n):
     a, b = vals[i], vals[j]
     if not (need_min or need_max):
       vals[i], vals[j] = b, a
       continue
-    vals[i] = jnp.minimum(a, b) if need_min else None
-    vals[j] = jnp.maximum(a, b) if need_max else None
+    lower = a < b
+    vals[i] = jnp.where(lower, a, b) if need_min else None
+    vals[j] = jnp.where(lower, b, a) if need_max else None
   return vals[n // 2]
 
 
@@ -222,9 +255,9 @@ def _median_filter(u: jax.Array, ksize: int) -> jax.Array:
 # The solver.
 
 
-def _solve_level(i0, i1, u1, u2, *, tau, lambda_, theta, warps, epsilon, innerIterations,
+def _solve_level(i0, i1, u, *, tau, lambda_, theta, warps, epsilon, innerIterations,
                  outerIterations, medianFiltering):
-  """Refines the flow (u1, u2) at one pyramid level; all arrays (H, W) float32."""
+  """Refines the flow u (2, H, W) at one level with frames i0, i1 (H, W); float32 throughout."""
   h, w = i0.shape
   l_t = jnp.float32(lambda_ * theta)
   taut = jnp.float32(tau / theta)
@@ -232,35 +265,33 @@ def _solve_level(i0, i1, u1, u2, *, tau, lambda_, theta, warps, epsilon, innerIt
   scaled_eps = jnp.float32(epsilon * epsilon * h * w)
   tiny = jnp.float32(np.finfo(np.float32).eps)
   i1x, i1y = _centered_gradient(i1)
-  stack = jnp.stack([i1, i1x, i1y], axis=-1)
-  zeros = jnp.zeros_like(u1)
+  planes = _pad_for_warp(jnp.stack([i1, i1x, i1y]))
 
   def inner_step(carry, consts):
-    u1, u2, p11, p12, p21, p22, _ = carry
-    ix, iy, grad, rho_c = consts
-    # Thresholding step TH: v = u + d minimises the linearised L1 data term plus |v - u|² / 2θ.
-    rho = rho_c + ix * u1 + iy * u2
-    lt_grad = l_t * grad
-    fi = jnp.where(rho < -lt_grad, l_t, jnp.where(rho > lt_grad, -l_t,
-                   jnp.where(grad > tiny, -rho / jnp.where(grad > tiny, grad, 1), 0)))
-    v1, v2 = u1 + fi * ix, u2 + fi * iy
-    # Primal step, then the dual (Chambolle) projection step with τ / θ.
-    n1 = v1 + theta * _divergence(p11, p12)
-    n2 = v2 + theta * _divergence(p21, p22)
-    err = jnp.sum(jnp.square(n1 - u1) + jnp.square(n2 - u2))
-    u1x, u1y = _forward_gradient(n1)
-    u2x, u2y = _forward_gradient(n2)
-    ng1 = 1 + taut * jnp.sqrt(u1x * u1x + u1y * u1y)
-    ng2 = 1 + taut * jnp.sqrt(u2x * u2x + u2y * u2y)
-    return (n1, n2, (p11 + taut * u1x) / ng1, (p12 + taut * u1y) / ng1,
-            (p21 + taut * u2x) / ng2, (p22 + taut * u2y) / ng2, err)
+    u, px, py, _ = carry
+    i, rho_c, inv_grad = consts
+    # Thresholding step TH: v = u + fi ∇I1w minimises the linearised L1 data term + |v - u|² / 2θ.
+    # OpenCV's three cases (rho < -λθ|∇I|², > λθ|∇I|², else -rho / |∇I|²) are this clip; where
+    # |∇I|² < float eps the step is below 1e-5 px either way.
+    rho = rho_c + i[0] * u[0] + i[1] * u[1]
+    fi = jnp.clip(-rho * inv_grad, -l_t, l_t)
+    n = u + fi * i + theta * _divergence(px, py)
+    err = jnp.sum(jnp.square(n - u))
+    # Dual step: p <- (p + τ/θ ∇u) / (1 + τ/θ |∇u|), with the forward differences of u.
+    gx = n[:, :, 1:] - n[:, :, :-1]
+    gy = n[:, 1:, :] - n[:, :-1, :]
+    gy_at_x = _pad(gy[:, :, :-1], bottom=1)
+    gx_at_y = _pad(gx[:, :-1, :], right=1)
+    px = (px + taut * gx) / (1 + taut * jnp.sqrt(gx * gx + gy_at_x * gy_at_x))
+    py = (py + taut * gy) / (1 + taut * jnp.sqrt(gy * gy + gx_at_y * gx_at_y))
+    return n, px, py, err
 
   def warp_step(_, carry):
-    u1, u2, p11, p12, p21, p22 = carry
-    i1w, ix, iy = _warp_bicubic(stack, u1, u2)
-    grad = ix * ix + iy * iy
-    rho_c = i1w - ix * u1 - iy * u2 - i0
-    consts = (ix, iy, grad, rho_c)
+    u, px, py = carry
+    i1w, ix, iy = _warp_bicubic(planes, u[0], u[1])
+    i = jnp.stack([ix, iy])
+    rho_c = i1w - ix * u[0] - iy * u[1] - i0
+    consts = (i, rho_c, 1 / jnp.maximum(ix * ix + iy * iy, tiny))
 
     def inner_cond(c):
       return (c[1] < innerIterations) & (c[0][-1] > scaled_eps)
@@ -274,17 +305,17 @@ def _solve_level(i0, i1, u1, u2, *, tau, lambda_, theta, warps, epsilon, innerIt
     def outer_body(c):
       s, n_outer = c
       if medianFiltering > 1:
-        s = (_median_filter(s[0], medianFiltering), _median_filter(s[1], medianFiltering)) + s[2:]
+        s = (_median_filter(s[0], medianFiltering),) + s[1:]
       s, _ = jax.lax.while_loop(inner_cond, inner_body, (s, jnp.int32(0)))
       return s, n_outer + 1
 
-    init = (u1, u2, p11, p12, p21, p22, jnp.float32(np.inf))
+    init = (u, px, py, jnp.float32(np.inf))
     s, _ = jax.lax.while_loop(outer_cond, outer_body, (init, jnp.int32(0)))
     return s[:-1]
 
-  state = (u1, u2, zeros, zeros, zeros, zeros)
-  u1, u2, *_ = jax.lax.fori_loop(0, warps, warp_step, state)
-  return u1, u2
+  # The dual variables restart from 0 at every level, as in OpenCV.
+  state = (u, jnp.zeros((2, h, w - 1), jnp.float32), jnp.zeros((2, h - 1, w), jnp.float32))
+  return jax.lax.fori_loop(0, warps, warp_step, state)[0]
 
 
 @functools.partial(jax.jit, static_argnames=(
@@ -333,7 +364,7 @@ def tvl1_flow(frame0: jax.Array, frame1: jax.Array, *, tau: float = 0.125, lambd
     if level < len(shapes) - 1:
       (h, w), (nh, nw) = shapes[level + 1], shapes[level]
       u = _resize_linear(u, (nh, nw), (nh / h, nw / w)) / jnp.float32(scaleStep)
-    u = jnp.stack(solve(i0s[level], i1s[level], u[0], u[1]))
+    u = solve(i0s[level], i1s[level], u)
   return jnp.moveaxis(u, 0, -1)
 
 
