@@ -395,17 +395,25 @@ def test_torchvision_matches_torch_reference(tmp_path):
   x = np.asarray(resnet.normalize(_images(), "torchvision"))
   with torch.no_grad():
     t = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
-    t = net.maxpool(net.relu(net.bn1(net.conv1(t))))
-    ref = {}
+    ref = {"stem": net.relu(net.bn1(net.conv1(t)))}
+    ref["pool"] = t = net.maxpool(ref["stem"])
     for s, layer in enumerate((net.layer1, net.layer2, net.layer3, net.layer4)):
       t = layer(t)
       ref[f"stage{s + 2}"] = t.numpy().transpose(0, 2, 3, 1)
     ref["features"] = net.avgpool(t).flatten(1).numpy()
+  ref["stem"], ref["pool"] = (ref[k].numpy().transpose(0, 2, 3, 1) for k in ("stem", "pool"))
   variables = convert.from_torchvision(path, 50)
   got = resnet.ResNet(depth=50, variant="torchvision").apply(variables, x, return_stages=True)
   errors = {k: _rel_err(got[k], ref[k]) for k in ref}
   print("torchvision ResNet50 relative max-abs error:", {k: f"{e:.2e}" for k, e in errors.items()})
   assert max(errors.values()) <= TOL, errors
+
+  # A training checkpoint as action-recognition code saves it: DataParallel names inside a wrapper.
+  optimizer = torch.optim.SGD(net.parameters(), lr=0.01, momentum=0.9)
+  wrapped = tmp_path / "model_best.pth.tar"
+  torch.save({"epoch": 3, "best_prec1": 81.5, "optimizer": optimizer.state_dict(),
+              "state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}}, wrapped)
+  jax.tree.map(np.testing.assert_array_equal, convert.from_torchvision(wrapped, 50), variables)
 
 
 def test_inflate_conv1_averages_rgb_filters():

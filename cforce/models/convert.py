@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import logging
 import os
@@ -144,10 +145,16 @@ def _layers_keras_order(depth: int) -> tuple[list[_Layer], list[_Layer]]:
 
 def target_shapes(depth: int, variant: str, in_channels: int = 3, width: int = 64) -> dict[str, tuple]:
   """{'params/conv1/kernel': shape, 'batch_stats/bn1/mean': shape, ...} of ResNet's init tree."""
+  return dict(_target_shapes(int(depth), variant, int(in_channels), int(width)))
+
+
+@functools.lru_cache(maxsize=16)
+def _target_shapes(depth: int, variant: str, in_channels: int, width: int) -> tuple[tuple[str, tuple], ...]:
+  # Tracing ResNet-101 takes a second or two; conversion, saving and loading each need the tree.
   model = ResNet(depth=depth, variant=variant, in_channels=in_channels, width=width)
   tree = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 64, 64, in_channels), jnp.float32))
   flat = flax.traverse_util.flatten_dict(jax.tree.map(lambda s: tuple(s.shape), tree), sep="/")
-  return flat
+  return tuple(flat.items())
 
 
 # Leaf names: (flax collection/leaf) per source weight name.
