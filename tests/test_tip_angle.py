@@ -1,0 +1,121 @@
+"""Tip angle: second moments against scikit-image, the pipeline on drawn and simulated frames."""
+
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import skimage.measure
+
+from cforce.data import sim
+from cforce.preprocess import tip_angle
+
+H, W = 240, 320
+MM_PER_PX = 0.09
+
+
+def rect_poly(center, length, width, theta_deg):
+  """Corners (4, 2) x-right/y-down of a rectangle whose long axis has orientation theta (atan2(-dy, dx))."""
+  t = math.radians(theta_deg)
+  d = np.array([math.cos(t), -math.sin(t)])
+  n = np.array([-d[1], d[0]])
+  c = np.asarray(center, np.float64)
+  return np.array([c + a * length / 2 * d + b * width / 2 * n for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
+
+
+def fill(img, poly, value):
+  cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], value, cv2.LINE_AA, 4)
+
+
+def test_fold():
+  a = jnp.array([-270.0, -180.0, -90.0, -89.0, 0.0, 90.0, 91.0, 180.0, 269.0])
+  np.testing.assert_allclose(np.asarray(tip_angle.fold_deg(a)), [90, 0, 90, -89, 0, 90, -89, 0, 89], atol=1e-4)
+
+
+def test_orientation_equals_skimage_regionprops():
+  rng = np.random.default_rng(0)
+  orient = jax.jit(tip_angle.orientation_deg)
+  for theta in np.concatenate([[0.0, 45.0, 90.0, -45.0], rng.uniform(-90, 90, 12)]):
+    img = np.zeros((96, 128), np.uint8)
+    length, width = rng.uniform(20, 60), rng.uniform(6, 18)
+    fill(img, rect_poly(rng.uniform(45, 80, 2), length, width, theta), 255)
+    mask = img > 127
+    props = skimage.measure.regionprops(mask.astype(np.uint8))[0]
+    ours, area, centroid = orient(mask)
+    # skimage: angle from the row axis to the major axis; theta = that angle - 90 deg, folded.
+    want = float(tip_angle.fold_deg(math.degrees(props.orientation) - 90.0))
+    assert abs(float(tip_angle.fold_deg(ours - want))) < 1e-3, theta
+    assert abs(float(tip_angle.fold_deg(ours - theta))) < 2.0
+    assert int(area) == props.area
+    np.testing.assert_allclose(np.asarray(centroid), props.centroid[::-1], atol=1e-3)
+
+
+def drawn_frame(theta_deg, rng, *, tip=True):
+  """Dark scene with a bright 4x2 mm tip electrode, three 1x2 mm rings behind it and bright clutter."""
+  img = np.full((H, W, 3), 70, np.uint8)
+  img += rng.integers(0, 6, img.shape, dtype=np.uint8)
+  px = 1 / MM_PER_PX
+  c = np.array([160.0, 120.0]) + rng.uniform(-10, 10, 2)
+  t = math.radians(theta_deg)
+  d = np.array([math.cos(t), -math.sin(t)])
+  if tip:
+    fill(img, rect_poly(c, 4 * px, 2 * px, theta_deg), (205, 205, 200))
+  for k in range(3):
+    fill(img, rect_poly(c - (4.5 + 3 * k) * px * d, 1 * px, 2 * px, theta_deg), (205, 205, 200))
+  fill(img, rect_poly((10, 20), 80, 60, 10), (230, 230, 230))  # a large bright patch on the border
+  cv2.circle(img, (280, 200), 4, (240, 240, 240), -1)  # a small bright speck
+  return img
+
+
+def test_pipeline_on_drawn_electrodes():
+  rng = np.random.default_rng(1)
+  phi = -22.0
+  sizes = tip_angle.sizes_px(MM_PER_PX)
+  for theta in [0.0, 30.0, 45.0, 60.0, 89.0, -15.0, -45.0, -75.0]:
+    frame = drawn_frame(theta, rng)
+    res = tip_angle.tip_angle(frame, phi, MM_PER_PX)
+    assert bool(res.valid)
+    # The kept pixels are exactly the thresholded electrode: its 8-connected component of gray > 0.6.
+    labels = skimage.measure.label(frame @ np.array([0.299, 0.587, 0.114]) > 0.6 * 255, connectivity=2)
+    cx, cy = np.round(np.asarray(res.centroid_xy)).astype(int)
+    want = labels == labels[cy, cx]
+    got = np.asarray(tip_angle.electrode_mask(frame, closing_px=sizes[0], probe_px=sizes[1]))
+    np.testing.assert_array_equal(got, want)
+    # Within the rasterisation error of a 44 x 22 px antialiased bar.
+    assert abs(float(tip_angle.fold_deg(res.axis_deg - theta))) < 1.5, theta
+    assert abs(float(tip_angle.fold_deg(res.angle_deg - res.axis_deg + phi))) < 1e-4
+
+
+def test_no_electrode_is_flagged():
+  res = tip_angle.tip_angle(drawn_frame(20.0, np.random.default_rng(2), tip=False), -20.0, MM_PER_PX)
+  assert not bool(res.valid) and float(res.angle_deg) == 0.0
+
+
+def test_structuring_element_sizes():
+  closing, probe = tip_angle.sizes_px(0.09)
+  assert closing == 3
+  # The probe square fits inside the 2 mm electrode at any angle but not inside a 1 mm ring.
+  assert probe * math.sqrt(2) <= 2 / 0.09 and probe > 1 / 0.09
+  with pytest.raises(ValueError):
+    tip_angle.sizes_px(0.0)
+
+
+@pytest.fixture(scope='module')
+def simulated():
+  return [sim.simulate_sequence(np.random.default_rng(seed), 30) for seed in (21, 22)]
+
+
+def test_tip_angle_matches_the_simulator(simulated):
+  errors = []
+  for seq in simulated:
+    res = tip_angle.tip_angles(seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px'])
+    assert np.asarray(res.valid).all()
+    errors.append(np.abs(np.asarray(tip_angle.fold_deg(res.angle_deg - seq.truth['tip_angle_deg']))))
+    # The kept component is the simulator's tip electrode.
+    electrode = seq.truth['electrode_mask']
+    assert (np.abs(np.asarray(res.area_px) - electrode.sum((1, 2))) < 0.1 * electrode.sum((1, 2))).all()
+  errors = np.concatenate(errors)
+  print(f'tip angle: {100 * (errors <= 1).mean():.1f} % within 1 deg, median error {np.median(errors):.3f} deg')
+  assert (errors <= 1.0).mean() >= 0.95
