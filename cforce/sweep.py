@@ -1,0 +1,267 @@
+"""α/β sweep of the loss: `python -m cforce.sweep --config experiments/X.py --workdir DIR
+[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--sequential | --speedup]`.
+
+Every (α, β) grid point (flags, else config.sweep.alpha × config.sweep.beta) is trained with the run's
+config otherwise unchanged. The points share data and architecture, so they train together as ONE
+vmapped model: K parameter sets and optimizer states stacked on a leading axis, the same batches, one
+jitted step with (α, β) as vmapped loss arguments. `--sequential` trains them one after the other with
+the plain (un-vmapped) train step instead; `--speedup` does both, checks that they agree and prints the
+measured speed-up.
+
+Each point keeps the parameters of its best validation epoch (early stopping per point, exactly as
+`cforce.train` would); its test MAE is measured with those. Writes:
+
+  DIR/config.json      the resolved base config
+  DIR/results.json     one row per point: alpha, beta, best_epoch, val_mae, test_mae, diverged; timing
+                       (total, first epochs with compilation, steady seconds per epoch) and speed-up
+  DIR/results.md       the same as a markdown table
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from cforce import checkpoint as ckpt_lib
+from cforce import train as train_lib
+from cforce.errors import ConfigError, cli_main
+
+
+def grid_points(alphas: Sequence[float], betas: Sequence[float]) -> list[tuple[float, float]]:
+  """The (α, β) grid in α-major order."""
+  if not alphas or not betas:
+    raise ConfigError('sweep: the α and β lists must not be empty')
+  return [(float(a), float(b)) for a in alphas for b in betas]
+
+
+def _masked_mae(pred: np.ndarray, batch: dict) -> tuple[np.ndarray, float]:
+  """Per-model sum of |error| over valid steps (K,), and the number of valid values."""
+  err = np.abs(pred - batch['force'][None]) * batch['mask'][None, ..., None]
+  return err.reshape(len(pred), -1).sum(1), float(batch['mask'].sum() * 2)
+
+
+def _split_mae(predict_k, params_k, data, indices, config) -> np.ndarray:
+  """(K,) MAE of every model over the sequences in `indices`."""
+  total, count = 0.0, 0.0
+  for batch in train_lib.batches_of(data, indices, config)[1]:
+    s, c = _masked_mae(np.asarray(predict_k(params_k, batch)), batch)
+    total, count = total + s, count + c
+  return total / count
+
+
+def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
+             points: Sequence[tuple[float, float]], *, vmapped: bool = True,
+             progress: bool = True) -> tuple[list[dict], dict]:
+  """Trains every (α, β) point.
+
+  Returns:
+    (rows, timing): one dict per point (alpha, beta, best_epoch, val_mae, test_mae, diverged, params —
+    the best-validation parameters as NumPy arrays); timing {'total_s', 'first_epochs_s' (the first
+    epoch of every group, which includes compilation), 'steady_epoch_s' (seconds per later epoch,
+    summed over groups)}.
+  """
+  t_start = time.time()
+  first_epochs, steady = 0.0, 0.0
+  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  model, tx = train_lib.build_model(config), train_lib.make_optimizer(config)
+  _, first = train_lib.batches_of(data, data.split.train[:1], config)
+  state0 = train_lib.init_state(config, model, tx, next(first))
+  step = train_lib.make_train_step(model, tx, config)
+  predict = train_lib.make_predict(model, config)
+  # Per-model values carry a leading K axis on the host side in both modes; sequentially the device
+  # state stays un-stacked so the baseline runs exactly the trainer's step.
+  if vmapped:
+    groups = [list(points)]
+    step_k = jax.jit(jax.vmap(step, in_axes=(0, None, 0, 0)), donate_argnums=0)
+    predict_k = jax.jit(jax.vmap(predict, in_axes=(0, None)))
+
+    def stacked(tree):
+      return tree
+
+    def start(k):
+      return jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * k), state0)
+  else:
+    groups = [[p] for p in points]
+    step_1 = jax.jit(step, donate_argnums=0)
+    predict_1 = jax.jit(predict)
+
+    def step_k(state, batch, a, b):
+      new, loss = step_1(state, batch, a[0], b[0])
+      return new, loss[None]
+
+    def predict_k(variables, batch):
+      return predict_1(jax.tree_util.tree_map(lambda x: x[0], variables), batch)[None]
+
+    def stacked(tree):
+      return jax.tree_util.tree_map(lambda x: x[None], tree)
+
+    def start(k):
+      del k
+      return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state0)
+
+  patience = config.train.early_stopping_patience
+  steps_per_epoch = -(-len(data.split.train) // config.train.batch_size)
+  results = []
+  for group in groups:
+    k = len(group)
+    states = start(k)
+    alphas = jnp.array([a for a, _ in group], jnp.float32)
+    betas = jnp.array([b for _, b in group], jnp.float32)
+    best_val = np.full(k, np.inf)
+    best_epoch = np.zeros(k, int)
+    bad = np.zeros(k, int)
+    stopped = np.zeros(k, bool)
+    diverged = np.zeros(k, bool)
+    best_vars = jax.device_get(stacked(train_lib.variables_of(states)))
+    desc = f'{len(group)} points vmapped' if vmapped else f'alpha={group[0][0]:g} beta={group[0][1]:g}'
+    bar = tqdm(total=steps_per_epoch * config.train.epochs, desc=desc, unit='step', file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+    t_group = time.time()
+    epoch_ends = []
+    for epoch in range(config.train.epochs):
+      for batch in train_lib.batches_of(data, data.split.train, config, epoch=epoch)[1]:
+        states, loss = step_k(states, batch, alphas, betas)
+        loss = np.asarray(loss)
+        diverged |= ~np.isfinite(loss)
+        bar.update(1)
+        bar.set_postfix(epoch=epoch + 1, loss=np.array2string(loss, precision=4, max_line_width=60))
+      if diverged.all():
+        break
+      variables = stacked(train_lib.variables_of(states))
+      if data.split.val:
+        val = _split_mae(predict_k, variables, data, data.split.val, config)
+      else:
+        val = np.full(k, -float(epoch))
+      improved = (val < best_val) & ~stopped & ~diverged
+      if improved.any():
+        host = jax.device_get(variables)
+        best_vars = jax.tree_util.tree_map(
+            lambda old, new: np.where(improved.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+            best_vars, host)
+      best_val = np.where(improved, val, best_val)
+      best_epoch = np.where(improved, epoch + 1, best_epoch)
+      bad = np.where(improved, 0, bad + 1)
+      if patience:
+        stopped |= bad >= patience
+      epoch_ends.append(time.time())
+      if (stopped | diverged).all():
+        break
+    bar.close()
+    if epoch_ends:
+      first_epochs += epoch_ends[0] - t_group
+      if len(epoch_ends) > 1:
+        steady += (epoch_ends[-1] - epoch_ends[0]) / (len(epoch_ends) - 1)
+    test = (_split_mae(predict_k, best_vars, data, data.split.test, config) if data.split.test
+            else np.full(k, np.nan))
+    for j, (a, b) in enumerate(group):
+      results.append({
+          'alpha': a, 'beta': b, 'best_epoch': int(best_epoch[j]), 'diverged': bool(diverged[j]),
+          'val_mae': float(best_val[j]) if data.split.val and not diverged[j] else float('nan'),
+          'test_mae': float(test[j]) if not diverged[j] else float('nan'),
+          'params': jax.tree_util.tree_map(lambda x, j=j: x[j], best_vars['params']),
+      })
+  return results, {'total_s': time.time() - t_start, 'first_epochs_s': first_epochs,
+                   'steady_epoch_s': steady}
+
+
+def results_table(rows: Sequence[dict]) -> str:
+  lines = ['| α | β | best epoch | val MAE (N) | test MAE (N) |', '|---|---|---|---|---|']
+  for r in rows:
+    note = ' (diverged)' if r['diverged'] else ''
+    lines.append(f'| {r["alpha"]:g} | {r["beta"]:g} | {r["best_epoch"]} | {r["val_mae"]:.4f} | '
+                 f'{r["test_mae"]:.4f}{note} |')
+  return '\n'.join(lines) + '\n'
+
+
+def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
+              alphas: Sequence[float] | None = None, betas: Sequence[float] | None = None,
+              mode: str = 'vmapped') -> dict:
+  """Trains the grid ('vmapped', 'sequential', or 'both' to measure the speed-up) and writes DIR's
+  results; returns {'rows', 'timing_s', 'speedup', 'max_abs_diff_val_mae'}."""
+  config = train_lib.resolve_config(config)
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  ckpt_lib.save_config(workdir, config)
+  points = grid_points(alphas if alphas is not None else config.sweep.alpha,
+                       betas if betas is not None else config.sweep.beta)
+  data = train_lib.load_data(config)
+  timing, rows = {}, {}
+  for m in (('vmapped', 'sequential') if mode == 'both' else (mode,)):
+    rows[m], timing[m] = fit_grid(config, data, points, vmapped=m == 'vmapped')
+  main_rows = rows.get('vmapped') or rows['sequential']
+  out = {'points': len(points), 'rows': [{k: v for k, v in r.items() if k != 'params'} for r in main_rows],
+         'timing_s': timing}
+  if mode == 'both':
+    out['speedup'] = timing['sequential']['total_s'] / timing['vmapped']['total_s']
+    if timing['vmapped']['steady_epoch_s'] > 0:
+      out['speedup_steady'] = timing['sequential']['steady_epoch_s'] / timing['vmapped']['steady_epoch_s']
+    diffs = [abs(a['val_mae'] - b['val_mae']) for a, b in zip(rows['vmapped'], rows['sequential'])
+             if math.isfinite(a['val_mae']) and math.isfinite(b['val_mae'])]
+    out['max_abs_diff_val_mae'] = max(diffs) if diffs else float('nan')
+  tmp = workdir / '.results.json.tmp'
+  tmp.write_text(json.dumps(out, indent=2) + '\n')
+  os.replace(tmp, workdir / 'results.json')
+  table = results_table(out['rows'])
+  tmp = workdir / '.results.md.tmp'
+  tmp.write_text(table)
+  os.replace(tmp, workdir / 'results.md')
+  out['table'] = table
+  return out
+
+
+def _floats(text: str | None, flag: str) -> list[float] | None:
+  if text is None:
+    return None
+  try:
+    return [float(v) for v in text.split(',') if v.strip()]
+  except ValueError:
+    raise ConfigError(f'--{flag}: expected comma-separated numbers, got {text!r}') from None
+
+
+@cli_main
+def main(argv: Sequence[str] | None = None) -> int:
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
+  argv = list(sys.argv if argv is None else argv)
+  fv = flags.FlagValues()
+  holder = config_flags.DEFINE_config_file('config', None, 'experiment config file', flag_values=fv,
+                                           sys_argv=argv)
+  flags.DEFINE_string('workdir', None, 'output folder of the sweep', flag_values=fv)
+  flags.DEFINE_string('alpha', None, 'comma-separated α values (default config.sweep.alpha)', flag_values=fv)
+  flags.DEFINE_string('beta', None, 'comma-separated β values, N (default config.sweep.beta)', flag_values=fv)
+  flags.DEFINE_boolean('sequential', False, 'train the points one by one (no vmap)', flag_values=fv)
+  flags.DEFINE_boolean('speedup', False, 'train both ways and report the vmap speed-up', flag_values=fv)
+  config = train_lib.parse_config_flags(argv, fv, holder)
+  if not fv.workdir:
+    raise ConfigError('--workdir: required (the sweep output folder)')
+  if fv.sequential and fv.speedup:
+    raise ConfigError('--sequential and --speedup exclude each other')
+  train_lib.enable_compilation_cache()
+  mode = 'both' if fv.speedup else 'sequential' if fv.sequential else 'vmapped'
+  out = run_sweep(config, fv.workdir, alphas=_floats(fv.alpha, 'alpha'), betas=_floats(fv.beta, 'beta'),
+                  mode=mode)
+  print(out['table'], end='')
+  for m, t in out['timing_s'].items():
+    print(f'{m}: {t["total_s"]:.1f} s for {out["points"]} points (first epochs, with compilation, '
+          f'{t["first_epochs_s"]:.1f} s; then {t["steady_epoch_s"]:.2f} s per epoch)')
+  if 'speedup' in out:
+    steady = out.get('speedup_steady', float('nan'))
+    print(f'speed-up of the vmapped sweep for K={out["points"]}: {out["speedup"]:.2f}x overall, '
+          f'{steady:.2f}x per epoch after compilation (goal ≥ {0.7 * out["points"]:.1f}x); '
+          f'max |Δ val MAE| vmapped vs sequential: {out["max_abs_diff_val_mae"]:.2e} N')
+  print(f'results: {pathlib.Path(fv.workdir) / "results.md"}')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
