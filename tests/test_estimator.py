@@ -145,6 +145,22 @@ def test_features_path(name):
   assert (moved > 1e-5) == ('shape' in cfg.modalities), moved
 
 
+@pytest.mark.parametrize('name', estimator.NETWORKS)
+def test_image_path_traces(name):
+  """Every network from images, traced (compiling ten ResNets would take minutes): output shape and
+  one backbone per modality, with the input channels `backbone()` gives it."""
+  cfg = _tiny_config(name, frozen=False)
+  net = estimator.build(cfg)
+  images = _inputs(cfg, frozen=False)
+  force, variables = jax.eval_shape(net.init_with_output, jax.random.key(0), images, MASK)
+  assert force.shape == (B, T, 2)
+  backbones = {k for k in variables['params'] if k.endswith('_backbone')}
+  assert backbones == {f'{m}_backbone' for m in cfg.modalities} == set(variables['batch_stats'])
+  for m in cfg.modalities:
+    conv1 = variables['params'][f'{m}_backbone']['conv1']['kernel']
+    assert conv1.shape[2] == estimator.backbone(cfg, m).in_channels == images[m].shape[-1]
+
+
 def test_image_path_gradients_and_frozen_equivalence():
   """lstm_mfn from images: both backbones get gradients, and the network equals its frozen twin fed
   the features `backbone()` computes (every other network shares this encoder code)."""
@@ -227,6 +243,12 @@ def test_config_errors():
     build('lstm_flow', use_angle=True)
   with pytest.raises(ConfigError, match='model.flow_layers'):
     build('gru_flow', flow_layers=())
+  with pytest.raises(ConfigError, match='model.transformer.num_heads'):
+    build('transformer_shape', transformer=dict(num_heads=2, mlp_dim=2, num_layers=1, dropout=0.0, causal=True))
+  with pytest.raises(ConfigError, match='model.backbone.depth'):
+    cfg = estimator.default_model_config('lstm_shape')
+    cfg.backbone.depth = 100
+    estimator.build(cfg)
   with pytest.raises(ConfigError, match='model.flow_stack'):
     build('lstm_flow', flow_stack=0)
   cfg = _tiny_config('lstm_shape', frozen=True)

@@ -150,8 +150,10 @@ def backbone(model_cfg: ml_collections.ConfigDict, modality: str) -> resnet.ResN
   if modality not in MODALITIES:
     raise ConfigError(f'modality: unknown {modality!r}; expected one of {MODALITIES}')
   bb = model_cfg.backbone
-  if int(bb.depth) not in (18, 34, 50, 101, 152):
-    raise ConfigError(f'model.backbone.depth: must be one of 18, 34, 50, 101, 152, got {bb.depth}')
+  try:
+    resnet.architecture(int(bb.depth))
+  except ValueError as e:
+    raise ConfigError(f'model.backbone.depth: {e}') from None
   if bb.variant not in resnet.VARIANTS:
     raise ConfigError(f'model.backbone.variant: must be one of {resnet.VARIANTS}, got {bb.variant!r}')
   return resnet.ResNet(depth=int(bb.depth), variant=bb.variant, in_channels=_in_channels(model_cfg, modality),
@@ -196,7 +198,12 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
     dense = int(model_cfg[f'{m}_dense'])
     _check(dense > 0, f'{m}_dense', f'must be positive, got {dense}')
     layers = _sizes(model_cfg[f'{m}_layers'], f'{m}_layers')
-    if model_cfg.temporal != 'transformer':
+    if model_cfg.temporal == 'transformer':
+      d_model = dense + (use_angle and m == 'shape')
+      heads = int(model_cfg.transformer.num_heads)
+      _check(heads > 0 and d_model % heads == 0, 'transformer.num_heads',
+             f"{heads} heads do not divide the {m} stream's model dimension {d_model}")
+    else:
       _check(len(layers) > 0, f'{m}_layers', 'needs at least one recurrent layer')
     streams.append(StreamSpec(modality=m, dense=dense, layers=layers, use_angle=use_angle and m == 'shape',
                               backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
