@@ -1,11 +1,13 @@
 """TV-L1 flow against OpenCV's DualTVL1 on frame pairs with a known flow, plus its building blocks."""
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import ndimage
 
+from cforce.errors import ConfigError
 from cforce.preprocess import tvl1
 
 # The paper's Table II values (τ, nscales, warps, ε) and OpenCV's defaults otherwise, scale step 0.5.
@@ -111,23 +113,25 @@ def test_pyramid_levels_match_opencv(shape, scale_step):
 
 
 def test_batch_matches_single_pairs():
+  # One pyramid level and few warps: this compiles two more programs.
   params = dict(PARAMS, warps=3)
-  pairs = [known_flow_pair((40, 56), m, seed=s) for m, s in [(1.0, 7), (3.0, 8)]]
+  shape = (24, 32)
+  pairs = [known_flow_pair(shape, m, seed=s) for m, s in [(0.5, 7), (1.0, 8)]]
   f0 = np.stack([p[0] for p in pairs])
   f1 = np.stack([p[1] for p in pairs])
   batch = np.asarray(tvl1.tvl1_flow_batch(f0, f1, **params))
-  assert batch.shape == (2, 40, 56, 2)
+  assert batch.shape == (2,) + shape + (2,)
   for b in range(2):
     single = np.asarray(tvl1.tvl1_flow(f0[b], f1[b], **params))
     # The batch runs each stopping test until both pairs stopped, so allow extra refinement.
     assert np.abs(batch[b] - single).mean() < 0.02
-    assert epe(batch[b], pairs[b][2], 6) < 0.25
+    assert epe(batch[b], pairs[b][2], 4) < 0.1
 
 
 def test_median_filter_and_resize_match_opencv():
   u = np.random.default_rng(1).normal(0, 3, (37, 45)).astype(np.float32)
   for k in (3, 5):
-    np.testing.assert_array_equal(np.asarray(tvl1._median_filter(jnp.asarray(u), k)),
+    np.testing.assert_array_equal(np.asarray(jax.jit(tvl1._median_filter, static_argnums=1)(u, k)),
                                   cv2.medianBlur(u, k))
   for fx, shape in [(0.5, (18, 22)), (0.8, (30, 36))]:
     np.testing.assert_allclose(np.asarray(tvl1._resize_linear(jnp.asarray(u), shape, (fx, fx))),
@@ -159,6 +163,9 @@ def test_rgb_to_gray_matches_opencv():
                              rtol=1e-6, atol=1e-3)
 
 
-def test_rejects_unsupported_gamma():
-  with pytest.raises(NotImplementedError):
-    tvl1.tvl1_flow(np.zeros(SHAPE, np.float32), np.zeros(SHAPE, np.float32), gamma=0.1)
+@pytest.mark.parametrize('bad', [dict(gamma=0.1), dict(scaleStep=1.0), dict(medianFiltering=4),
+                                 dict(warps=0)])
+def test_rejects_unsupported_parameters(bad):
+  frame = np.zeros(SHAPE, np.float32)
+  with pytest.raises(ConfigError):
+    tvl1.tvl1_flow(frame, frame, **bad)

@@ -22,16 +22,23 @@ the warp uses the exact sub-pixel position (OpenCV quantises it to 1/32 px).
 
 Convention: `flow[y, x] = (dx, dy)` in pixels with `frame1(p + flow(p)) ≈ frame0(p)`, OpenCV's.
 Frames are gray, float in [0, 255] (OpenCV scales float input by 255, so it wants [0, 1]).
+
+Cost on CPU is set by memory passes, not arithmetic, so the layout is chosen for XLA's fusion: the
+dual variables live on pixel edges (no padding in the dual step), one primal-dual iteration is four
+fused passes, the warped planes are materialised once per warp, and the median is a pruned sorting
+network of compare-and-selects on shifted views. Pyramid shapes are static, derived from the frame
+shape, so `tvl1_flow` compiles once per frame size and parameter set.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cforce.errors import ConfigError
 
 # cv2.COLOR_RGB2GRAY weights (ITU-R BT.601).
 _GRAY_WEIGHTS = (0.299, 0.587, 0.114)
@@ -318,9 +325,11 @@ def _solve_level(i0, i1, u, *, tau, lambda_, theta, warps, epsilon, innerIterati
   return jax.lax.fori_loop(0, warps, warp_step, state)[0]
 
 
-@functools.partial(jax.jit, static_argnames=(
-    'tau', 'lambda_', 'theta', 'nscales', 'warps', 'epsilon', 'innerIterations', 'outerIterations',
-    'scaleStep', 'gamma', 'medianFiltering'))
+_PARAM_NAMES = ('tau', 'lambda_', 'theta', 'nscales', 'warps', 'epsilon', 'innerIterations',
+                'outerIterations', 'scaleStep', 'gamma', 'medianFiltering')
+
+
+@functools.partial(jax.jit, static_argnames=_PARAM_NAMES)
 def tvl1_flow(frame0: jax.Array, frame1: jax.Array, *, tau: float = 0.125, lambda_: float = 0.15,
               theta: float = 0.3, nscales: int = 15, warps: int = 9, epsilon: float = 0.04,
               innerIterations: int = 30, outerIterations: int = 10, scaleStep: float = 0.5,
@@ -338,17 +347,24 @@ def tvl1_flow(frame0: jax.Array, frame1: jax.Array, *, tau: float = 0.125, lambd
     innerIterations, outerIterations: iterations per median-filter block and blocks per warp.
     scaleStep: pyramid scale factor in (0, 1).
     gamma: OpenCV's illumination-change term; only 0 (off) is supported.
-    medianFiltering: median filter size applied to the flow per outer iteration (1 = off; 3 or 5).
+    medianFiltering: median filter size applied to the flow per outer iteration (1 = off, odd).
 
   Returns:
     (H, W, 2) float32 flow (dx, dy) in pixels, frame1(p + flow(p)) ≈ frame0(p).
+
+  Raises:
+    ConfigError: a parameter outside what the scheme supports.
   """
   if gamma != 0.0:
-    raise NotImplementedError('tvl1_flow supports gamma == 0 only')
-  if frame0.shape != frame1.shape or frame0.ndim != 2:
-    raise ValueError(f'frames must be two (H, W) arrays of one shape, got {frame0.shape}, {frame1.shape}')
+    raise ConfigError(f'tvl1 gamma: only 0 (no illumination term) is supported, got {gamma}')
   if not 0.0 < scaleStep < 1.0:
-    raise ValueError(f'scaleStep must lie in (0, 1), got {scaleStep}')
+    raise ConfigError(f'tvl1 scaleStep: must lie in (0, 1), got {scaleStep}')
+  if medianFiltering < 1 or (medianFiltering > 1 and medianFiltering % 2 == 0):
+    raise ConfigError(f'tvl1 medianFiltering: must be 1 (off) or an odd size, got {medianFiltering}')
+  if min(warps, innerIterations, outerIterations, nscales) < 1:
+    raise ConfigError('tvl1 warps, innerIterations, outerIterations, nscales: must all be >= 1')
+  if frame0.shape != frame1.shape or frame0.ndim != 2 or min(frame0.shape) < 2:
+    raise ValueError(f'frames must be two (H, W) arrays of one shape, got {frame0.shape}, {frame1.shape}')
   shapes = pyramid_shapes(*frame0.shape, nscales, scaleStep)
   i0s = [jnp.asarray(frame0, jnp.float32)]
   i1s = [jnp.asarray(frame1, jnp.float32)]
@@ -368,11 +384,14 @@ def tvl1_flow(frame0: jax.Array, frame1: jax.Array, *, tau: float = 0.125, lambd
   return jnp.moveaxis(u, 0, -1)
 
 
+@functools.partial(jax.jit, static_argnames=_PARAM_NAMES)
 def tvl1_flow_batch(frames0: jax.Array, frames1: jax.Array, **params) -> jax.Array:
-  """`tvl1_flow` over (B, H, W) frame pairs -> (B, H, W, 2) float32, via `jax.vmap`.
+  """`tvl1_flow` over (B, H, W) frame pairs -> (B, H, W, 2) float32, vectorised with `jax.vmap`.
 
-  Under vmap each stopping test runs until every pair in the batch has stopped, so a pair may take
-  a few more iterations than alone (more iterations only refine it). For the flow of a sequence
-  `frames` (T, H, W) from t - 1 to t use `tvl1_flow_batch(frames[:-1], frames[1:])`.
+  Takes the keyword parameters of `tvl1_flow`. Under vmap each stopping test runs until every pair
+  in the batch has stopped, so a pair may take a few more iterations than alone (they only refine
+  it). The flow of a sequence `frames` (T, H, W) from t - 1 to t is
+  `tvl1_flow_batch(frames[:-1], frames[1:])`. On CPU a loop of `tvl1_flow` calls is as fast; the
+  vectorised form is for accelerators.
   """
   return jax.vmap(functools.partial(tvl1_flow, **params))(frames0, frames1)
