@@ -1,6 +1,8 @@
 """Flow encoding: quantisation round trip, causal stacking layout, resizing that rescales vectors."""
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -96,3 +98,12 @@ def test_crop_resize_matches_opencv_on_an_integer_window():
   # The whole field as the window is a plain resize.
   np.testing.assert_allclose(np.asarray(fe.crop_resize(field, (0, 0, 30, 40), (15, 20))),
                              np.asarray(fe.resize(field, (15, 20))), atol=1e-5)
+
+
+def test_crop_resize_box_can_be_traced():
+  rng = np.random.default_rng(5)
+  field = rng.normal(size=(20, 24, 2)).astype(np.float32)
+  f = jax.jit(lambda x, box: fe.crop_resize(x, box, (10, 10)))
+  for box in [(2.0, 3.0, 10.0, 12.0), (0.0, 0.0, 20.0, 24.0)]:
+    np.testing.assert_allclose(np.asarray(f(field, jnp.asarray(box))),
+                               np.asarray(fe.crop_resize(field, box, (10, 10))), atol=1e-5)

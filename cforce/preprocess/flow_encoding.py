@@ -75,30 +75,30 @@ def resize(flow: jax.Array, size: tuple[int, int], method: str = "linear",
   return scale_vectors(out, w / in_w, h / in_h)
 
 
-def crop_resize(flow: jax.Array, box: tuple[float, float, float, float], size: tuple[int, int],
-                method: str = "linear", antialias: bool = True) -> jax.Array:
+def crop_resize(flow: jax.Array, box: jax.Array | tuple[float, float, float, float],
+                size: tuple[int, int], method: str = "linear", antialias: bool = True) -> jax.Array:
   """Resamples the window `box` of a flow field to (h, w), rescaling vectors to the output pixels.
 
   Args:
     flow: (..., H, W, 2) float flow in px of the H x W grid.
     box: (top, left, height, width) of the window in px of the H x W grid, pixel edges (the full
-      field is (0, 0, H, W)); fractional values allowed.
+      field is (0, 0, H, W)); fractional values allowed, and it may be a traced array (one
+      compilation serves every box).
     size: (h, w) output size.
     method, antialias: as `jax.image.scale_and_translate`.
 
   Returns:
     (..., h, w, 2) float32 flow in px of the output grid: x scaled by w/width, y by h/height.
   """
-  top, left, height, width = (float(v) for v in box)
+  top, left, height, width = jnp.asarray(box, jnp.float32)
   h, w = size
   flow = jnp.asarray(flow, jnp.float32)
   sy, sx = h / height, w / width
   out = jax.image.scale_and_translate(
       flow, flow.shape[:-3] + (h, w, 2), spatial_dims=(flow.ndim - 3, flow.ndim - 2),
-      scale=jnp.asarray([sy, sx], jnp.float32),
-      translation=jnp.asarray([-top * sy, -left * sx], jnp.float32), method=method,
+      scale=jnp.stack([sy, sx]), translation=jnp.stack([-top * sy, -left * sx]), method=method,
       antialias=antialias)
-  return scale_vectors(out, sx, sy)
+  return out * jnp.stack([sx, sy])
 
 
 def stack(flow: jax.Array, num_steps: int, pad: Literal["zero", "edge"] = "zero") -> jax.Array:

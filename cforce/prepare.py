@@ -1,0 +1,444 @@
+"""`python -m cforce.prepare --raw DIR --out DIR`: recordings -> the prepared TFDS dataset.
+
+For every recording under --raw (cforce.data.recording.list_recordings), per frame t:
+  * shape: ViBe foreground (cforce.preprocess.vibe, initialised from the recording's background plate
+    when it has one, else from frame 0) -> the frame masked by it, cropped/resized to S x S
+    (cforce.preprocess.shape);
+  * angle: tip angle relative to the tissue (cforce.preprocess.tip_angle) from the frame, the
+    recording's meta mm_per_px and tissue_angle_deg;
+  * flow: TV-L1 (cforce.preprocess.tvl1, paper parameters by default) from gray frame t-1 to t (zeros
+    at t = 0), cropped/resized with the same window as the shape image, vectors rescaled to px of the
+    S x S crop, encoded to uint8 (cforce.preprocess.flow_encoding, clip +-flow_bound px);
+then writes cforce.data.dataset (one example per sequence; flow_stack L is metadata, stacking happens
+at read time).
+
+Speed: TV-L1 dominates. `flow_scale` < 1 computes it on frames resized by that factor (antialiased
+bilinear) and is the one knob that trades accuracy for time; the default 1.0 is the paper's full
+resolution. Every stage is jit-compiled once per frame size and runs frame by frame (TV-L1 per frame
+pair), dispatched asynchronously.
+
+Reruns: each recording's example is cached in <out>/cache/<name>-<key>.npz, the key hashing the
+recording's bytes and every parameter, so an interrupted run resumes where it stopped; a finished
+dataset whose metadata shows the same parameters and recordings is left alone. The dataset is built in
+a hidden temp folder and renamed into place at the end, so an interrupted run never leaves one that
+looks complete. The cache may be deleted at any time (--drop-cache deletes it after a build).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import contextlib
+import functools
+import hashlib
+import inspect
+import json
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+import time
+import zlib
+from typing import Any, Iterator, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+
+import cforce
+from cforce.data import dataset
+from cforce.data import recording as recording_lib
+from cforce.errors import ConfigError, cli_main
+from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
+
+# Bumped whenever the meaning of a prepared example changes, so older caches are not reused.
+FORMAT = 1
+CACHE_DIR = "cache"
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters.
+
+
+def _check_keys(group: str, given: Mapping[str, Any], fn) -> dict[str, Any]:
+  allowed = [n for n, p in inspect.signature(fn).parameters.items() if p.kind == p.KEYWORD_ONLY]
+  unknown = sorted(set(given) - set(allowed))
+  if unknown:
+    raise ConfigError(f"{group}: unknown parameter(s) {', '.join(unknown)}; "
+                      f"known: {', '.join(allowed)}")
+  return dict(given)
+
+
+def make_params(*, image_size: int = 224, flow_stack: int = 1,
+                flow_bound: float = flow_encoding.DEFAULT_BOUND, flow_scale: float = 1.0,
+                seed: int = 0, vibe_params: Mapping[str, Any] | None = None,
+                tvl1_params: Mapping[str, Any] | None = None,
+                tip_angle_params: Mapping[str, Any] | None = None,
+                shape_params: Mapping[str, Any] | None = None) -> dict[str, Any]:
+  """The JSON-serialisable parameter record of a prepared dataset (see `prepare` for the fields)."""
+  if image_size < 8:
+    raise ConfigError(f"image_size: must be at least 8, got {image_size}")
+  if flow_stack < 1:
+    raise ConfigError(f"flow_stack: must be at least 1, got {flow_stack}")
+  if not flow_bound > 0:
+    raise ConfigError(f"flow_bound: must be positive, got {flow_bound}")
+  if not 0 < flow_scale <= 1:
+    raise ConfigError(f"flow_scale: must lie in (0, 1], got {flow_scale}")
+  return {
+      "image_size": int(image_size),
+      "flow_stack": int(flow_stack),
+      "flow_bound": float(flow_bound),
+      "flow_scale": float(flow_scale),
+      "seed": int(seed),
+      "vibe": _check_keys("vibe", vibe_params or {}, vibe.init),
+      "tvl1": _check_keys("tvl1", tvl1_params or {}, tvl1.tvl1_flow),
+      "tip_angle": _check_keys("tip_angle", tip_angle_params or {}, tip_angle.tip_angle),
+      "shape": _check_keys("shape", shape_params or {}, shape.shape_images),
+      "format": FORMAT,
+  }
+
+
+def _digest(*parts: Any) -> str:
+  h = hashlib.blake2b(digest_size=16)
+  for p in parts:
+    h.update(json.dumps(p, sort_keys=True).encode())
+  return h.hexdigest()
+
+
+def fingerprint(rec_dir: pathlib.Path) -> str:
+  """Hash of every file's relative path and bytes in a recording folder (hidden files skipped)."""
+  h = hashlib.blake2b(digest_size=16)
+  for p in sorted(rec_dir.rglob("*")):
+    rel = p.relative_to(rec_dir)
+    if p.is_dir() or any(part.startswith(".") for part in rel.parts):
+      continue
+    h.update(str(rel).encode() + b"\0")
+    with open(p, "rb") as f:
+      for block in iter(lambda: f.read(1 << 20), b""):
+        h.update(block)
+    h.update(b"\0")
+  return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------------
+# One recording.
+
+
+_vibe_init = jax.jit(vibe.init, static_argnames=("radius", "subsampling", "num_samples",
+                                                  "min_matches"))
+_vibe_step = jax.jit(vibe.step)
+
+
+def _vibe_masks(key: jax.Array, frames: np.ndarray, background: np.ndarray | None,
+                params: Mapping[str, Any]) -> np.ndarray:
+  """(T, H, W) bool ViBe foreground, one jitted step per frame (compiled once per frame size, where a
+  `lax.scan` over the sequence would compile once per length)."""
+  init_key, step_key = jax.random.split(key)
+  state = _vibe_init(init_key, frames[0] if background is None else background, **params)
+  masks = []
+  for frame, k in zip(frames, jax.random.split(step_key, frames.shape[0])):
+    state, mask = _vibe_step(state, frame, k)
+    masks.append(mask)
+  return np.asarray(jnp.stack(masks))
+
+
+def _tip_angles(frames: np.ndarray, meta: Mapping[str, Any],
+                params: Mapping[str, Any]) -> tuple[np.ndarray, int]:
+  """(T,) float32 tip angle relative to the tissue (degrees) and the number of frames without one.
+
+  A frame where no tip electrode is found takes the angle of the last frame that had one (what a
+  live estimator would know); frames before the first detection take the first detected angle, and
+  a recording with none at all gets zeros. Frame by frame, compiled once per frame size and scale.
+  """
+  results = [tip_angle.tip_angle(f, meta["tissue_angle_deg"], meta["mm_per_px"], **params)
+             for f in frames]
+  angles = np.asarray(jnp.stack([r.angle_deg for r in results]), np.float32)
+  valid = np.asarray(jnp.stack([r.valid for r in results]), bool)
+  if not valid.any():
+    return np.zeros_like(angles), int(valid.size)
+  last = np.maximum.accumulate(np.where(valid, np.arange(valid.size), -1))
+  filled = np.where(last >= 0, angles[np.maximum(last, 0)], angles[np.argmax(valid)])
+  return filled.astype(np.float32), int((~valid).sum())
+
+
+def _shape_images(frames: np.ndarray, masks: np.ndarray, size: int,
+                  params: Mapping[str, Any]) -> tuple[np.ndarray, shape.Box]:
+  """(T, S, S, 3) uint8 masked frames over the sequence's crop window, and that window.
+
+  shape.shape_images frame by frame, so one compilation serves every sequence length.
+  """
+  box = shape.crop_box(frames.shape[1:3], params.get("crop", "full"), params.get("roi"))
+  opts = {k: params[k] for k in ("method", "antialias") if k in params}
+  box_arr = jnp.asarray(box, jnp.float32)
+  images = [shape.masked_frame(f, m, box_arr, size, **opts) for f, m in zip(frames, masks)]
+  return np.asarray(jnp.stack(images)), box
+
+
+@functools.partial(jax.jit, static_argnames=("size", "bound", "method", "antialias"))
+def _crop_encode(flow: jax.Array, box: jax.Array, size: int, bound: float, method: str,
+                 antialias: bool) -> jax.Array:
+  return flow_encoding.encode(
+      flow_encoding.crop_resize(flow, box, (size, size), method=method, antialias=antialias), bound)
+
+
+@jax.jit
+def _gray(frames: jax.Array) -> jax.Array:
+  return tvl1.rgb_to_gray(frames)
+
+
+@functools.partial(jax.jit, static_argnames=("size",))
+def _resize_gray(gray: jax.Array, size: tuple[int, int]) -> jax.Array:
+  return jax.image.resize(gray, gray.shape[:-2] + size, method="linear", antialias=True)
+
+
+def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
+                    progress: tqdm.tqdm | None = None) -> tuple[dict[str, Any], dict[str, int]]:
+  """The prepared example of one recording (keys and dtypes of cforce.data.dataset).
+
+  Args:
+    rec: a loaded recording.
+    params: from `make_params`.
+    progress: optional bar advanced by one per frame pair of flow.
+
+  Returns:
+    (example, stats): example with shape (T,S,S,3) uint8, flow (T,S,S,2) uint8, angle (T,) float32
+    deg, force (T,2) float32 N, frame_times (T,) float32 s, length, amplitude_mm, frequency_hz,
+    tissue_angle_deg, name; stats {'angle_missing': frames without a detected tip electrode}.
+  """
+  s = params["image_size"]
+  frames = rec.frames
+  num_t, height, width = frames.shape[:3]
+  key = jax.random.fold_in(jax.random.key(params["seed"]), zlib.crc32(rec.name.encode()))
+
+  masks = _vibe_masks(key, frames, rec.background, params["vibe"])
+  shape_images, box = _shape_images(frames, masks, s, params["shape"])
+  angles, angle_missing = _tip_angles(frames, rec.meta, params["tip_angle"])
+
+  # Flow from t-1 to t on gray frames, optionally at reduced resolution; the crop window of the shape
+  # image in full-resolution px maps to the flow grid by the same factors.
+  gray = _gray(frames)
+  fh, fw = height, width
+  if params["flow_scale"] < 1:
+    fh, fw = max(16, round(height * params["flow_scale"])), max(16, round(width * params["flow_scale"]))
+    gray = _resize_gray(gray, (fh, fw))
+  top, left, box_h, box_w = box
+  flow_box = jnp.asarray([top * fh / height, left * fw / width, box_h * fh / height,
+                          box_w * fw / width], jnp.float32)
+  # The flow window is resampled like the shape image (shape.shape_images' method and antialias).
+  resample = {"method": params["shape"].get("method", "linear"),
+              "antialias": bool(params["shape"].get("antialias", True))}
+  codes = [jnp.full((s, s, 2), flow_encoding.ZERO_CODE, jnp.uint8)]
+  for t in range(1, num_t):
+    flow = tvl1.tvl1_flow(gray[t - 1], gray[t], **params["tvl1"])
+    codes.append(_crop_encode(flow, flow_box, s, params["flow_bound"], resample["method"],
+                              resample["antialias"]))
+    if progress is not None:
+      codes[-1].block_until_ready()
+      progress.update(1)
+  example = {
+      "shape": np.asarray(shape_images, np.uint8),
+      "flow": np.asarray(jnp.stack(codes)),
+      "angle": np.asarray(angles, np.float32),
+      "force": np.asarray(rec.force, np.float32),
+      "frame_times": np.asarray(rec.frame_times, np.float32),
+      "length": np.int32(num_t),
+      "amplitude_mm": np.float32(rec.meta["amplitude_mm"]),
+      "frequency_hz": np.float32(rec.meta["frequency_hz"]),
+      "tissue_angle_deg": np.float32(rec.meta["tissue_angle_deg"]),
+      "name": rec.name,
+  }
+  return example, {"angle_missing": angle_missing}
+
+
+# --------------------------------------------------------------------------------------------------
+# Cache of finished examples.
+
+
+_STAT_PREFIX = "stat_"
+
+
+def _save_example(path: pathlib.Path, example: Mapping[str, Any], stats: Mapping[str, int]) -> None:
+  fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
+  arrays = {**{k: np.asarray(v) for k, v in example.items()},
+            **{_STAT_PREFIX + k: np.asarray(v) for k, v in stats.items()}}
+  try:
+    with os.fdopen(fd, "wb") as f:
+      np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+  except BaseException:
+    with contextlib.suppress(FileNotFoundError):
+      os.unlink(tmp)
+    raise
+
+
+def _load_example(path: pathlib.Path) -> tuple[dict[str, Any], dict[str, int]]:
+  with np.load(path, allow_pickle=False) as z:
+    ex = {k: z[k] for k in z.files if not k.startswith(_STAT_PREFIX)}
+    stats = {k[len(_STAT_PREFIX):]: int(z[k]) for k in z.files if k.startswith(_STAT_PREFIX)}
+  ex["name"] = str(ex["name"])
+  for k in ("length", "amplitude_mm", "frequency_hz", "tissue_angle_deg"):
+    ex[k] = ex[k][()]
+  return ex, stats
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole dataset.
+
+
+def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_size: int = 224,
+            flow_stack: int = 1, flow_bound: float = flow_encoding.DEFAULT_BOUND,
+            flow_scale: float = 1.0, seed: int = 0,
+            vibe_params: Mapping[str, Any] | None = None,
+            tvl1_params: Mapping[str, Any] | None = None,
+            tip_angle_params: Mapping[str, Any] | None = None,
+            shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
+            force: bool = False, progress: bool = True) -> pathlib.Path:
+  """Builds (or finds) the prepared dataset of the recordings in raw_dir.
+
+  Args:
+    raw_dir: folder of recording folders.
+    out_dir: TFDS data_dir of the dataset (config.data.dir); see cforce.data.dataset for the layout.
+    image_size: S, side of the square shape and flow images (224 for the paper's ResNets).
+    flow_stack: L, steps stacked per flow input at read time (metadata only; 1 = the paper's flow of
+      two frames; 10 = the UCF101 two-stream networks' 20-channel input).
+    flow_bound: flow clip bound in px of the S x S crop (flow_encoding.DEFAULT_BOUND = 20).
+    flow_scale: resolution factor at which TV-L1 runs (1.0 = full resolution, as the paper).
+    seed: seed of the ViBe randomness (each recording folds in a hash of its name).
+    vibe_params, tvl1_params, tip_angle_params, shape_params: keyword overrides of
+      vibe.run, tvl1.tvl1_flow, the tip-angle and the shape-image functions (paper values by default).
+    keep_cache: keep <out>/cache after a successful build (lets a later build with more recordings
+      reuse the finished ones); False deletes it.
+    force: rebuild even when a finished dataset with the same parameters is there.
+    progress: tqdm bars over recordings and flow frames.
+
+  Returns:
+    out_dir as a Path; read it with cforce.data.dataset.read_all(out_dir).
+
+  Raises:
+    RecordingError: the first invalid recording (all are validated before any is processed).
+    ConfigError: an unknown or invalid parameter.
+  """
+  raw_dir, out_dir = pathlib.Path(raw_dir).resolve(), pathlib.Path(out_dir)
+  params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
+                       flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,
+                       tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
+                       shape_params=shape_params)
+  rec_dirs = recording_lib.list_recordings(raw_dir)
+  prints = {p.name: fingerprint(p) for p in rec_dirs}
+  identity = {"params": params, "recordings": prints}
+  identity_digest = _digest(identity)
+  if not force and dataset.is_complete(out_dir):
+    if dataset.dataset_info(out_dir).get("identity") == identity_digest:
+      return out_dir
+
+  cache = out_dir / CACHE_DIR
+  cache.mkdir(parents=True, exist_ok=True)
+  dataset.remove_incomplete(out_dir)
+  entries = {p.name: cache / f"{p.name}-{_digest(params, prints[p.name])}.npz" for p in rec_dirs}
+  todo = [p for p in rec_dirs if not entries[p.name].exists()]
+  # Validate every recording still to do before the long work starts, so a bad one fails fast.
+  for p in todo:
+    recording_lib.load_recording(p)
+
+  bar = tqdm.tqdm(total=len(rec_dirs), desc="prepare", unit="rec", disable=not progress)
+  bar.update(len(rec_dirs) - len(todo))
+  with bar:
+    for p in todo:
+      rec = recording_lib.load_recording(p)
+      bar.set_postfix_str(p.name)
+      with tqdm.tqdm(total=max(rec.num_frames - 1, 0), desc=f"flow {p.name}", unit="frame",
+                     leave=False, disable=not progress) as frame_bar:
+        example, stats = compute_example(rec, params, frame_bar if progress else None)
+      for stale in cache.glob("*.npz"):
+        if stale.name.rsplit("-", 1)[0] == p.name:  # this recording's entries for other parameters
+          stale.unlink()
+      _save_example(entries[p.name], example, stats)
+      bar.update(1)
+
+  lengths, angle_missing = {}, {}
+  for p in rec_dirs:
+    with np.load(entries[p.name], allow_pickle=False) as z:  # reads only the members asked for
+      lengths[p.name] = int(z["length"])
+      angle_missing[p.name] = int(z[_STAT_PREFIX + "angle_missing"])
+  metadata = {
+      **{k: params[k] for k in ("image_size", "flow_stack", "flow_bound", "flow_scale")},
+      "params": params,
+      "recordings": prints,
+      "raw_dir": str(raw_dir),
+      "num_sequences": len(rec_dirs),
+      "num_frames": int(sum(lengths.values())),
+      "lengths": lengths,
+      "angle_missing": angle_missing,
+      "cforce_version": cforce.__version__,
+      "identity": identity_digest,
+  }
+
+  def examples() -> Iterator[dict[str, Any]]:
+    for p in rec_dirs:
+      yield _load_example(entries[p.name])[0]
+
+  dataset.write(out_dir, image_size=params["image_size"], metadata=metadata, examples=examples,
+                progress=progress)
+  if not keep_cache:
+    shutil.rmtree(cache, ignore_errors=True)
+  return out_dir
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI.
+
+
+def _key_values(items: list[str] | None, flag: str) -> dict[str, Any]:
+  out = {}
+  for item in items or []:
+    name, sep, value = item.partition("=")
+    if not sep or not name:
+      raise ConfigError(f"{flag} {item!r}: expected KEY=VALUE")
+    try:
+      out[name] = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      out[name] = value
+  return out
+
+
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(
+      prog="python -m cforce.prepare",
+      description="Compute shape images, TV-L1 flow and tip angles of recordings into a TFDS dataset.")
+  parser.add_argument("--raw", required=True, help="folder of recording folders")
+  parser.add_argument("--out", required=True, help="dataset folder (TFDS data_dir)")
+  parser.add_argument("--image-size", type=int, default=224, help="S of the S x S images (224)")
+  parser.add_argument("--flow-stack", type=int, default=1,
+                      help="L flow steps per input, stacked at read time (1)")
+  parser.add_argument("--flow-bound", type=float, default=flow_encoding.DEFAULT_BOUND,
+                      help="flow clip bound, px of the crop (%(default)s)")
+  parser.add_argument("--flow-scale", type=float, default=1.0,
+                      help="run TV-L1 on frames resized by this factor, e.g. 0.5 (1.0 = full res)")
+  parser.add_argument("--seed", type=int, default=0, help="ViBe seed (0)")
+  for group in ("vibe", "tvl1", "tip-angle", "shape"):
+    parser.add_argument(f"--{group}", action="append", metavar="KEY=VALUE",
+                        help=f"override a {group} parameter (repeatable)")
+  parser.add_argument("--force", action="store_true", help="rebuild even if up to date")
+  parser.add_argument("--drop-cache", action="store_true",
+                      help="delete the per-recording cache after a successful build")
+  parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+  args = parser.parse_args(argv)
+  start = time.perf_counter()
+  out = prepare(args.raw, args.out, image_size=args.image_size, flow_stack=args.flow_stack,
+                flow_bound=args.flow_bound, flow_scale=args.flow_scale, seed=args.seed,
+                vibe_params=_key_values(args.vibe, "--vibe"),
+                tvl1_params=_key_values(args.tvl1, "--tvl1"),
+                tip_angle_params=_key_values(args.tip_angle, "--tip-angle"),
+                shape_params=_key_values(args.shape, "--shape"), keep_cache=not args.drop_cache,
+                force=args.force, progress=not args.no_progress)
+  info = dataset.dataset_info(out)
+  print(f"dataset {dataset.version_dir(out)}: {info['num_sequences']} sequences, "
+        f"{info['num_frames']} frames, S={info['image_size']} "
+        f"({time.perf_counter() - start:.1f} s)")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(cli_main(main)())

@@ -1,0 +1,244 @@
+"""cforce.prepare: recordings -> dataset; round trip, reruns, interruption, bad input (exit 2)."""
+
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import tensorflow_datasets as tfds
+
+from cforce import prepare as prep
+from cforce.data import dataset
+from cforce.data.recording import load_recording, write_recording
+from cforce.data import sim
+from cforce.errors import RecordingError, cli_main
+from cforce.preprocess import flow_encoding
+
+S = 32
+# Small TV-L1 settings keep compilation and runtime short; every test uses the same ones, so the
+# process compiles once per frame size.
+TVL1 = {"nscales": 1, "warps": 1, "outerIterations": 1, "innerIterations": 10, "medianFiltering": 1}
+# The thin catheter moves ~1.5 px per frame at 160 px, a fraction of a px once averaged into the
+# 32 px crop: a 1 px bound keeps the codes fine enough (1/127.5 px) to see it.
+BOUND = 1.0
+OPTS = dict(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1, progress=False)
+MM_PER_PX = 0.2
+
+
+def _synthetic(num_frames, seed, *, size=(120, 160), with_background=True):
+  """A textured plate and a catheter (shaft + bright 4 mm x 2 mm tip electrode) moving across it."""
+  rng = np.random.default_rng(seed)
+  h, w = size
+  noise = cv2.GaussianBlur(rng.uniform(0, 1, (h, w, 3)).astype(np.float32), (0, 0), 2.5)
+  plate = (40 + 60 * (noise - noise.min()) / (noise.max() - noise.min())).astype(np.uint8)
+  length, width = 4.0 / MM_PER_PX, 2.0 / MM_PER_PX
+  frames = []
+  for t in range(num_frames):
+    img = plate.copy()
+    axis = math.radians(-60 + 3 * t + 5 * seed)
+    d = np.array([math.cos(axis), -math.sin(axis)])  # image (dx, dy) of the tip axis
+    tip = np.array([80 + 1.5 * t, 80 - 0.5 * t])
+    base = tip - d * length
+    cv2.line(img, (40, 0), tuple(int(round(v)) for v in base), (150, 120, 90), 5, cv2.LINE_AA)
+    centre = tip - d * length / 2
+    box = cv2.boxPoints(((centre[0], centre[1]), (length, width), -math.degrees(axis)))
+    cv2.fillConvexPoly(img, np.round(box * 16).astype(np.int32), (235, 235, 235), cv2.LINE_AA, 4)
+    frames.append(img)
+  frame_times = np.arange(num_frames) / 10.0
+  log_t = np.arange(0, frame_times[-1] + 0.011, 0.01)
+  log = np.stack([0.05 * np.sin(np.pi * log_t + seed), -0.1 + 0.02 * np.cos(log_t)], -1)
+  meta = dict(tissue_angle_deg=-20.0, amplitude_mm=2.0 + seed, frequency_hz=0.5,
+              mm_per_px=MM_PER_PX)
+  return dict(frames=np.stack(frames), frame_times=frame_times, force_log_times=log_t,
+              force_log=log, meta=meta, background=plate if with_background else None)
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory):
+  root = tmp_path_factory.mktemp("raw")
+  write_recording(root / "seq_a", **_synthetic(5, 0))
+  write_recording(root / "seq_b", **_synthetic(4, 1, with_background=False))
+  return root
+
+
+@pytest.fixture(scope="module")
+def prepared(raw, tmp_path_factory):
+  out = tmp_path_factory.mktemp("out") / "ds"
+  assert prep.prepare(raw, out, **OPTS) == out
+  return out
+
+
+def test_round_trip_equals_the_pipeline(raw, prepared):
+  got = dataset.read_all(prepared)
+  assert [g["name"] for g in got] == ["seq_a", "seq_b"]
+  params = prep.make_params(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1)
+  for g in got:
+    rec = load_recording(raw / g["name"])
+    want, _ = prep.compute_example(rec, params)
+    t = rec.num_frames
+    assert g["shape"].shape == (t, S, S, 3) and g["shape"].dtype == np.uint8
+    assert g["flow"].shape == (t, S, S, 2) and g["flow"].dtype == np.uint8
+    for k in ("angle", "force", "frame_times"):
+      assert g[k].dtype == np.float32 and g[k].shape[0] == t
+    for k in ("shape", "flow", "angle"):
+      np.testing.assert_array_equal(g[k], want[k], err_msg=k)
+    np.testing.assert_array_equal(g["force"], rec.force)
+    np.testing.assert_array_equal(g["frame_times"], rec.frame_times.astype(np.float32))
+    assert g["length"] == t and g["length"].dtype == np.int32
+    for k in ("amplitude_mm", "frequency_hz", "tissue_angle_deg"):
+      assert g[k] == np.float32(rec.meta[k]) and g[k].dtype == np.float32
+    # No motion before the first frame; motion of the catheter afterwards.
+    assert np.all(g["flow"][0] == flow_encoding.ZERO_CODE)
+    flow = np.asarray(flow_encoding.decode(g["flow"][1:], BOUND))
+    assert np.all(flow[..., 0].sum((1, 2)) > 1.0)  # the catheter moves right in every step
+    # The shape image holds the catheter (masked frame), not the whole scene.
+    assert 0 < np.mean(g["shape"].any(-1)) < 0.5
+  info = dataset.dataset_info(prepared)
+  assert (info["image_size"], info["flow_stack"], info["flow_bound"], info["flow_scale"]) == (
+      S, 2, BOUND, 1.0)
+  assert info["params"]["tvl1"] == TVL1
+  assert info["raw_dir"] == str(raw.resolve())
+  assert (info["num_sequences"], info["num_frames"]) == (2, 9)
+  assert sorted(info["recordings"]) == ["seq_a", "seq_b"]
+
+
+def test_tip_angle_reaches_the_dataset(prepared):
+  # The synthetic electrode axis is at -60 + 3 t + 5 seed degrees, the tissue at -20.
+  for g, seed in zip(dataset.read_all(prepared), (0, 1)):
+    truth = -60 + 3 * np.arange(g["length"]) + 5 * seed + 20.0
+    np.testing.assert_allclose(g["angle"], truth, atol=3.0)
+
+
+def test_readable_with_tfds_data_source(prepared):
+  source = tfds.data_source("cforce", data_dir=os.fspath(prepared), split="train")
+  assert len(source) == 2
+  names = sorted(source[i]["name"] for i in range(2))
+  assert names == [b"seq_a", b"seq_b"]
+  built = tfds.builder_from_directory(os.fspath(dataset.version_dir(prepared)))
+  assert built.info.features["shape"].shape == (None, S, S, 3)
+
+
+def _count_compute(monkeypatch, fail_on=None):
+  calls = []
+  real = prep.compute_example
+
+  def spy(rec, *args, **kwargs):
+    calls.append(rec.name)
+    if rec.name == fail_on:
+      raise RuntimeError(f"interrupted at {rec.name}")
+    return real(rec, *args, **kwargs)
+
+  monkeypatch.setattr(prep, "compute_example", spy)
+  return calls
+
+
+def test_rerun_skips_finished_work(raw, prepared, monkeypatch, tmp_path):
+  record = dataset.version_dir(prepared) / "cforce-train.array_record-00000-of-00001"
+  before = record.stat().st_mtime_ns
+  calls = _count_compute(monkeypatch)
+  prep.prepare(raw, prepared, **OPTS)
+  assert calls == [] and record.stat().st_mtime_ns == before  # finished dataset left alone
+
+  # Dataset gone, per-recording cache kept: rebuilt from the cache without recomputing.
+  out = tmp_path / "copy"
+  (out / prep.CACHE_DIR).mkdir(parents=True)
+  for f in (prepared / prep.CACHE_DIR).iterdir():
+    (out / prep.CACHE_DIR / f.name).write_bytes(f.read_bytes())
+  prep.prepare(raw, out, **OPTS)
+  assert calls == []
+  for a, b in zip(dataset.read_all(out), dataset.read_all(prepared)):
+    np.testing.assert_array_equal(a["flow"], b["flow"])
+
+  # Another parameter is other work.
+  prep.prepare(raw, out, **{**OPTS, "flow_bound": 2.0})
+  assert calls == ["seq_a", "seq_b"]
+  assert dataset.dataset_info(out)["flow_bound"] == 2.0
+
+
+def test_interrupted_run_leaves_no_dataset_and_resumes(raw, monkeypatch, tmp_path):
+  out = tmp_path / "ds"
+  calls = _count_compute(monkeypatch, fail_on="seq_b")
+  with pytest.raises(RuntimeError, match="interrupted at seq_b"):
+    prep.prepare(raw, out, **OPTS)
+  assert not dataset.is_complete(out)
+  assert not (out / dataset.NAME).exists()
+  assert [p.name.split("-")[0] for p in (out / prep.CACHE_DIR).iterdir()] == ["seq_a"]
+  with pytest.raises(Exception, match="no prepared cforce dataset"):
+    dataset.read_all(out)
+
+  monkeypatch.undo()
+  calls = _count_compute(monkeypatch)
+  prep.prepare(raw, out, **OPTS)
+  assert calls == ["seq_b"]  # seq_a came from the cache
+  assert [g["name"] for g in dataset.read_all(out)] == ["seq_a", "seq_b"]
+
+
+def test_bad_recording_stops_before_any_work(raw, tmp_path, monkeypatch):
+  bad_raw = tmp_path / "raw"
+  for name in ("seq_a", "seq_b"):
+    src = raw / name
+    for f in src.rglob("*"):
+      if f.is_file():
+        dst = bad_raw / name / f.relative_to(src)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(f.read_bytes())
+  force = bad_raw / "seq_b" / "force.csv"
+  force.write_text(force.read_text()[:-40].rsplit("\n", 1)[0] + "\n0.1,0.2\n")  # truncated row
+  calls = _count_compute(monkeypatch)
+  with pytest.raises(RecordingError, match="force.csv"):
+    prep.prepare(bad_raw, tmp_path / "ds", **OPTS)
+  assert calls == []
+
+  res = subprocess.run(
+      [sys.executable, "-m", "cforce.prepare", "--raw", str(bad_raw), "--out", str(tmp_path / "ds"),
+       "--image-size", str(S), "--no-progress"],
+      capture_output=True, text=True, timeout=120, cwd=pathlib.Path(__file__).parents[1])
+  assert res.returncode == 2, res.stderr
+  lines = res.stderr.strip().splitlines()
+  assert len(lines) == 1 and str(force) in lines[0], res.stderr
+  assert not dataset.is_complete(tmp_path / "ds")
+
+
+def test_unknown_parameter_is_a_config_error(raw, tmp_path, capsys):
+  rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"), "--tvl1", "warpz=3",
+                            "--no-progress"])
+  err = capsys.readouterr().err.strip().splitlines()
+  assert rc == 2 and len(err) == 1 and "warpz" in err[0]
+  assert not (tmp_path / "ds").exists()
+
+
+def _crop_sim(seed, num_frames, size=(120, 160)):
+  """A short simulated sequence, cut to a window around the tip electrode (same mm per px)."""
+  kw = sim.simulate_sequence(np.random.default_rng(seed), num_frames).as_kwargs()
+  ys, xs = np.nonzero(kw["truth"]["electrode_mask"].any(0))
+  h, w = size
+  top = int(np.clip((ys.min() + ys.max()) // 2 - h // 2, 0, kw["frames"].shape[1] - h))
+  left = int(np.clip((xs.min() + xs.max()) // 2 - w // 2, 0, kw["frames"].shape[2] - w))
+  win = (slice(top, top + h), slice(left, left + w))
+  kw["frames"] = kw["frames"][:, win[0], win[1]]
+  kw["background"] = kw["background"][win]
+  kw["truth"] = {"tip_angle_deg": kw["truth"]["tip_angle_deg"]}
+  return kw
+
+
+def test_simulated_sequences(tmp_path):
+  root = tmp_path / "raw"
+  for k in range(2):
+    write_recording(root / f"sim_{k}", **_crop_sim(k, 5))
+  out = prep.prepare(root, tmp_path / "ds", **OPTS)
+  got = dataset.read_all(out)
+  assert [g["name"] for g in got] == ["sim_0", "sim_1"]
+  for g in got:
+    rec = load_recording(root / g["name"])
+    np.testing.assert_array_equal(g["force"], rec.force)
+    assert g["tissue_angle_deg"] == np.float32(rec.meta["tissue_angle_deg"])
+    # mm_per_px and the tissue angle reach the tip-angle stage: the simulator's truth.
+    err = np.abs(g["angle"] - rec.truth["tip_angle_deg"])
+    assert np.median(err) < 1.0 and err.max() < 3.0, err
+    # ViBe from the background plate finds the catheter: some, but not most, of the window.
+    assert 0.01 < np.mean(g["shape"].any(-1)) < 0.6
+  assert dataset.dataset_info(out)["angle_missing"] == {"sim_0": 0, "sim_1": 0}
