@@ -72,16 +72,17 @@ def test_reconstruct_equals_skimage():
     np.testing.assert_array_equal(got[i], want)
 
 
-def test_label_partition_equals_skimage():
+def test_largest_marked_component_equals_skimage():
   rng = np.random.default_rng(4)
-  xs = rng.random((6, 40, 60)) < 0.5
-  labels = np.asarray(jax.jit(jax.vmap(morphology.label))(xs))
-  for x, ours in zip(xs, labels):
-    theirs = skimage.measure.label(x, connectivity=2)
-    assert (ours[~x] == x.size).all()
-    pairs = set(zip(ours[x].tolist(), theirs[x].tolist()))
-    assert len(pairs) == theirs.max() == len(np.unique(ours[x]))  # a bijection between the labellings
-    # Each label is the smallest flat index of its component.
-    flat = np.arange(x.size).reshape(x.shape)
-    for v in np.unique(theirs[x]):
-      assert (ours[theirs == v] == flat[theirs == v].min()).all()
+  masks = rng.random((6, 40, 60)) < 0.45
+  markers = rng.random(masks.shape) < 0.02
+  markers[0] = False  # nothing marked: empty result
+  got = np.asarray(jax.jit(jax.vmap(morphology.largest_marked_component))(markers, masks))
+  assert not got[0].any()
+  for marker, mask, ours in zip(markers[1:], masks[1:], got[1:]):
+    labels = skimage.measure.label(mask, connectivity=2)
+    marked = np.unique(labels[marker & mask])
+    marked = marked[marked > 0]
+    areas = np.array([(labels == v).sum() for v in marked])
+    best = marked[np.argmax(areas)]  # ties: the first in raster order, as skimage numbers them
+    np.testing.assert_array_equal(ours, labels == best)

@@ -115,16 +115,41 @@ def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 8) ->
       m = dilate(m, (3, 3)) & mask
     return m
 
-  def cond(carry):
-    prev, cur = carry
-    return jnp.any(prev != cur)
-
+  # All the work happens inside the loop, whose operands XLA materialises; a first step outside it
+  # would let XLA fuse (and recompute) the producers of `mask` into every dilation step.
   def body(carry):
     _, cur = carry
-    return cur, grow(cur)
+    new = grow(cur)
+    return jnp.any(new != cur), new
 
-  _, out = jax.lax.while_loop(cond, body, (marker, grow(marker)))
+  _, out = jax.lax.while_loop(lambda carry: carry[0], body, (jnp.bool_(True), marker))
   return out
+
+
+def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
+  """The largest 8-connected component of `mask` that holds a `marker` pixel, (H, W) bool.
+
+  Reconstructs one marked component at a time from its first marker pixel (raster order) and keeps
+  the largest, so the cost grows with the number of marked components (usually one or two) instead
+  of labelling the whole image. Ties go to the component met first. All False if nothing is marked.
+  """
+  mask = jnp.asarray(mask, bool)
+  marker = jnp.asarray(marker, bool) & mask
+  h, w = mask.shape
+
+  def body(carry):
+    remaining, best, best_area = carry
+    first = jnp.argmax(remaining.reshape(-1))
+    seed = (jnp.arange(h * w) == first).reshape(h, w)
+    component = reconstruct(seed, mask)
+    area = jnp.sum(component, dtype=jnp.int32)
+    better = area > best_area
+    return (remaining & ~component, jnp.where(better, component, best),
+            jnp.where(better, area, best_area))
+
+  _, best, _ = jax.lax.while_loop(lambda c: jnp.any(c[0]), body,
+                                  (marker, jnp.zeros_like(mask), jnp.int32(0)))
+  return best
 
 
 def border(shape: tuple[int, int]) -> jax.Array:
@@ -142,44 +167,3 @@ def clear_border(x: jax.Array) -> jax.Array:
   """
   x = jnp.asarray(x, bool)
   return x & ~reconstruct(x & border(x.shape), x)
-
-
-def label(x: jax.Array, max_iterations: int | None = None) -> jax.Array:
-  """8-connected component labels of a bool (H, W) mask.
-
-  Every pixel of a component gets the smallest flat index (y * W + x) of its pixels; background pixels
-  get `H * W`. Iterates a 3x3 min-filter restricted to the mask, plus pointer jumping through the label
-  image (label <- label[label]) so long components converge in far fewer steps than their length.
-
-  Args:
-    x: (H, W) bool.
-    max_iterations: optional bound on loop iterations (None: until stable).
-  Returns:
-    (H, W) int32 labels.
-  """
-  x = jnp.asarray(x, bool)
-  h, w = x.shape
-  none = h * w
-  lab = jnp.where(x, jnp.arange(h * w, dtype=jnp.int32).reshape(h, w), none)
-
-  def min3x3(a):
-    p = jnp.pad(a, 1, constant_values=none)
-    p = jnp.minimum(jnp.minimum(p[:-2], p[1:-1]), p[2:])
-    return jnp.minimum(jnp.minimum(p[:, :-2], p[:, 1:-1]), p[:, 2:])
-
-  def step(a):
-    a = jnp.where(x, min3x3(a), none)
-    flat = jnp.append(a.reshape(-1), none)
-    return flat[a.reshape(-1)].reshape(h, w)  # a label is a pixel of the same component: jump to its label
-
-  def cond(carry):
-    i, prev, cur = carry
-    ok = jnp.any(prev != cur)
-    return ok if max_iterations is None else ok & (i < max_iterations)
-
-  def body(carry):
-    i, _, cur = carry
-    return i + 1, cur, step(cur)
-
-  _, _, out = jax.lax.while_loop(cond, body, (0, lab, step(lab)))
-  return out

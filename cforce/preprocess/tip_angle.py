@@ -114,12 +114,7 @@ def electrode_mask(frame: jax.Array, *, closing_px: int, probe_px: int, threshol
   binary = morphology.clear_border(binary)
   closed = morphology.closing(binary, (closing_px, closing_px))
   probed = morphology.opening(closed, (probe_px, probe_px))
-  candidates = morphology.reconstruct(probed, closed)
-  labels = morphology.label(candidates)
-  h, w = binary.shape
-  area = jnp.zeros(h * w + 1, jnp.int32).at[labels.reshape(-1)].add(1)
-  area = area.at[h * w].set(0)  # the background label
-  return candidates & (labels == jnp.argmax(area))
+  return morphology.largest_marked_component(probed, closed)
 
 
 @functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold'))
