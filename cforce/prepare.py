@@ -141,7 +141,7 @@ def _vibe_masks(key: jax.Array, frames: np.ndarray, background: np.ndarray | Non
   for frame, k in zip(frames, jax.random.split(step_key, frames.shape[0])):
     state, mask = _vibe_step(state, frame, k)
     masks.append(mask)
-  return np.asarray(jnp.stack(masks))
+  return np.stack([np.asarray(m) for m in masks])
 
 
 def _tip_angles(frames: np.ndarray, meta: Mapping[str, Any],
@@ -154,8 +154,8 @@ def _tip_angles(frames: np.ndarray, meta: Mapping[str, Any],
   """
   results = [tip_angle.tip_angle(f, meta["tissue_angle_deg"], meta["mm_per_px"], **params)
              for f in frames]
-  angles = np.asarray(jnp.stack([r.angle_deg for r in results]), np.float32)
-  valid = np.asarray(jnp.stack([r.valid for r in results]), bool)
+  angles = np.array([r.angle_deg for r in results], np.float32)
+  valid = np.array([r.valid for r in results], bool)
   if not valid.any():
     return np.zeros_like(angles), int(valid.size)
   last = np.maximum.accumulate(np.where(valid, np.arange(valid.size), -1))
@@ -173,7 +173,7 @@ def _shape_images(frames: np.ndarray, masks: np.ndarray, size: int,
   opts = {k: params[k] for k in ("method", "antialias") if k in params}
   box_arr = jnp.asarray(box, jnp.float32)
   images = [shape.masked_frame(f, m, box_arr, size, **opts) for f, m in zip(frames, masks)]
-  return np.asarray(jnp.stack(images)), box
+  return np.stack([np.asarray(i) for i in images]), box
 
 
 @functools.partial(jax.jit, static_argnames=("size", "bound", "method", "antialias"))
@@ -183,14 +183,13 @@ def _crop_encode(flow: jax.Array, box: jax.Array, size: int, bound: float, metho
       flow_encoding.crop_resize(flow, box, (size, size), method=method, antialias=antialias), bound)
 
 
-@jax.jit
-def _gray(frames: jax.Array) -> jax.Array:
-  return tvl1.rgb_to_gray(frames)
-
-
 @functools.partial(jax.jit, static_argnames=("size",))
-def _resize_gray(gray: jax.Array, size: tuple[int, int]) -> jax.Array:
-  return jax.image.resize(gray, gray.shape[:-2] + size, method="linear", antialias=True)
+def _flow_gray(frame: jax.Array, size: tuple[int, int]) -> jax.Array:
+  """(H, W, 3) uint8 RGB -> (h, w) float32 gray in [0, 255], antialiased bilinear when resized."""
+  gray = tvl1.rgb_to_gray(frame)
+  if gray.shape == size:
+    return gray
+  return jax.image.resize(gray, size, method="linear", antialias=True)
 
 
 def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
@@ -218,28 +217,29 @@ def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
 
   # Flow from t-1 to t on gray frames, optionally at reduced resolution; the crop window of the shape
   # image in full-resolution px maps to the flow grid by the same factors.
-  gray = _gray(frames)
   fh, fw = height, width
   if params["flow_scale"] < 1:
     fh, fw = max(16, round(height * params["flow_scale"])), max(16, round(width * params["flow_scale"]))
-    gray = _resize_gray(gray, (fh, fw))
   top, left, box_h, box_w = box
   flow_box = jnp.asarray([top * fh / height, left * fw / width, box_h * fh / height,
                           box_w * fw / width], jnp.float32)
   # The flow window is resampled like the shape image (shape.shape_images' method and antialias).
   resample = {"method": params["shape"].get("method", "linear"),
               "antialias": bool(params["shape"].get("antialias", True))}
-  codes = [jnp.full((s, s, 2), flow_encoding.ZERO_CODE, jnp.uint8)]
+  codes = [np.full((s, s, 2), flow_encoding.ZERO_CODE, np.uint8)]
+  prev = _flow_gray(frames[0], (fh, fw))
   for t in range(1, num_t):
-    flow = tvl1.tvl1_flow(gray[t - 1], gray[t], **params["tvl1"])
+    cur = _flow_gray(frames[t], (fh, fw))
+    flow = tvl1.tvl1_flow(prev, cur, **params["tvl1"])
     codes.append(_crop_encode(flow, flow_box, s, params["flow_bound"], resample["method"],
                               resample["antialias"]))
+    prev = cur
     if progress is not None:
       codes[-1].block_until_ready()
       progress.update(1)
   example = {
       "shape": np.asarray(shape_images, np.uint8),
-      "flow": np.asarray(jnp.stack(codes)),
+      "flow": np.stack([np.asarray(c) for c in codes]),
       "angle": np.asarray(angles, np.float32),
       "force": np.asarray(rec.force, np.float32),
       "frame_times": np.asarray(rec.frame_times, np.float32),

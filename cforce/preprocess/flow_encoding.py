@@ -14,10 +14,12 @@ Conventions (shared with cforce.preprocess.tvl1 and the prepared dataset):
     [x_{t-L+1}, y_{t-L+1}, ..., x_t, y_t] (2L channels), as the UCF101 flow networks take them.
     Steps before the start of the sequence are padded with zero motion (pad='zero': 0.0 for float
     flow, 128 = encode(0) for uint8 flow) or with the first step repeated (pad='edge').
+All functions are jitted, with bound, size (a tuple), num_steps, pad, method and antialias static.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import jax
@@ -27,6 +29,7 @@ DEFAULT_BOUND = 20.0
 ZERO_CODE = 128  # encode(0.0) for any bound: round(127.5) with round-half-to-even
 
 
+@functools.partial(jax.jit, static_argnames=("bound",))
 def encode(flow: jax.Array, bound: float = DEFAULT_BOUND) -> jax.Array:
   """Quantises flow to uint8.
 
@@ -44,6 +47,7 @@ def encode(flow: jax.Array, bound: float = DEFAULT_BOUND) -> jax.Array:
   return jnp.clip(q, 0, 255).astype(jnp.uint8)
 
 
+@functools.partial(jax.jit, static_argnames=("bound",))
 def decode(code: jax.Array, bound: float = DEFAULT_BOUND) -> jax.Array:
   """Inverse of `encode`: uint8 codes (..., 2) -> float32 flow in px, in [-bound, bound]."""
   if bound <= 0:
@@ -56,6 +60,7 @@ def scale_vectors(flow: jax.Array, sx: float, sy: float) -> jax.Array:
   return flow * jnp.asarray([sx, sy], dtype=flow.dtype)
 
 
+@functools.partial(jax.jit, static_argnames=("size", "method", "antialias"))
 def resize(flow: jax.Array, size: tuple[int, int], method: str = "linear",
            antialias: bool = True) -> jax.Array:
   """Resamples a flow field to (h, w) and rescales its vectors to the new pixel size.
@@ -75,6 +80,7 @@ def resize(flow: jax.Array, size: tuple[int, int], method: str = "linear",
   return scale_vectors(out, w / in_w, h / in_h)
 
 
+@functools.partial(jax.jit, static_argnames=("size", "method", "antialias"))
 def crop_resize(flow: jax.Array, box: jax.Array | tuple[float, float, float, float],
                 size: tuple[int, int], method: str = "linear", antialias: bool = True) -> jax.Array:
   """Resamples the window `box` of a flow field to (h, w), rescaling vectors to the output pixels.
@@ -101,6 +107,7 @@ def crop_resize(flow: jax.Array, box: jax.Array | tuple[float, float, float, flo
   return out * jnp.stack([sx, sy])
 
 
+@functools.partial(jax.jit, static_argnames=("num_steps", "pad"))
 def stack(flow: jax.Array, num_steps: int, pad: Literal["zero", "edge"] = "zero") -> jax.Array:
   """Stacks each step with the num_steps-1 steps before it along channels (causal).
 
