@@ -16,6 +16,11 @@ FLOW_STACK = 2
 LENGTHS = np.array([4, 2])
 MASK = np.arange(T)[None] < LENGTHS[:, None]
 
+
+def _jit(fn, **kwargs):
+  """jax.jit without LLVM optimisation: these tiny networks run a few times, so compiling dominates."""
+  return jax.jit(fn, compiler_options={'xla_backend_optimization_level': 0}, **kwargs)
+
 # Table III, written out independently of the estimator's own table:
 # name -> (modalities, temporal, fusion, shape dense, flow dense, shape layers, flow layers, head)
 TABLE_III = {
@@ -86,7 +91,7 @@ def _loss_and_grad(net, variables):
     force = net.apply({**variables, 'params': params}, inputs, MASK)
     return jnp.sum(jnp.where(MASK[..., None], (force - target) ** 2, 0.0)), force
 
-  return jax.jit(jax.value_and_grad(loss, has_aux=True))
+  return _jit(jax.value_and_grad(loss, has_aux=True))
 
 
 def _assert_all_gradients_nonzero(grads):
@@ -181,9 +186,9 @@ def test_image_path_gradients_and_frozen_equivalence():
     assert bb.in_channels == (3 if m == 'shape' else 2 * FLOW_STACK)
     bb_vars = {c: variables[c][f'{m}_backbone'] for c in ('params', 'batch_stats')}
     x = images[m].reshape((B * T,) + images[m].shape[2:])
-    features[m] = jax.jit(bb.apply)(bb_vars, x).reshape(B, T, -1)
+    features[m] = _jit(bb.apply)(bb_vars, x).reshape(B, T, -1)
   frozen_params = {k: v for k, v in variables['params'].items() if not k.endswith('_backbone')}
-  frozen_force = jax.jit(estimator.build(frozen_cfg).apply)({'params': frozen_params}, features, MASK)
+  frozen_force = _jit(estimator.build(frozen_cfg).apply)({'params': frozen_params}, features, MASK)
   np.testing.assert_allclose(frozen_force, force, rtol=1e-4, atol=1e-5)
 
 

@@ -12,6 +12,11 @@ DIMS = (5, 6)
 T = 5
 
 
+def _jit(fn, **kwargs):
+  """jax.jit without LLVM optimisation: these tiny networks run a few times, so compiling dominates."""
+  return jax.jit(fn, compiler_options={'xla_backend_optimization_level': 0}, **kwargs)
+
+
 def _sigmoid(x):
   return 1.0 / (1.0 + np.exp(-x))
 
@@ -89,7 +94,7 @@ def test_matches_numpy_equations(gates_see_memory):
   xs, mask, lengths = _batch()
   model = mfn.MFN(LAYERS, d_attention=7, d_mem=4, hidden=5, gates_see_memory=gates_see_memory)
   variables = _init(model, xs, mask, seed=1)
-  per_step, final = jax.jit(model.apply)(variables, xs, mask)
+  per_step, final = _jit(model.apply)(variables, xs, mask)
   width = sum(s[-1] for s in LAYERS) + 4
   assert per_step.shape == (3, T, width) and final.shape == (3, width)
   p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), variables['params'])
@@ -123,7 +128,7 @@ def test_padding_invariance_and_dropout():
   xs, mask, _ = _batch()
   model = mfn.MFN(LAYERS, dropout=0.3)
   variables = _init(model, xs, mask, seed=2)
-  apply = jax.jit(model.apply, static_argnames='train')
+  apply = _jit(model.apply, static_argnames='train')
   per_step, final = apply(variables, xs, mask)
   rng = np.random.default_rng(3)
   xs_long = [np.concatenate([x, 10 * rng.normal(size=(3, 4, x.shape[-1])).astype(np.float32)], axis=1) for x in xs]

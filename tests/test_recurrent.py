@@ -13,6 +13,11 @@ SIZES = (5, 3)
 D = 4
 
 
+def _jit(fn, **kwargs):
+  """jax.jit without LLVM optimisation: these tiny networks run a few times, so compiling dominates."""
+  return jax.jit(fn, compiler_options={'xla_backend_optimization_level': 0}, **kwargs)
+
+
 def _sigmoid(x):
   return 1.0 / (1.0 + np.exp(-x))
 
@@ -87,7 +92,7 @@ def test_stack_matches_hand_unrolled_cells(kind, batch):
   x, mask, lengths = batch
   stack = recurrent.RecurrentStack(kind, SIZES)
   variables = _init(stack, x, mask, 1)
-  y, carries = jax.jit(stack.apply)(variables, x, mask)
+  y, carries = _jit(stack.apply)(variables, x, mask)
   assert y.shape == (len(lengths), x.shape[1], SIZES[-1])
   assert len(carries) == len(SIZES)
   for b, n in enumerate(lengths):
@@ -107,7 +112,7 @@ def test_padding_invariance(kind, batch):
   x, mask, _ = batch
   stack = recurrent.RecurrentStack(kind, SIZES)
   variables = _init(stack, x, mask, 2)
-  apply = jax.jit(stack.apply)
+  apply = _jit(stack.apply)
   y, carries = apply(variables, x, mask)
   # Appended steps hold garbage, not zeros: only the mask may keep them out.
   extra = np.random.default_rng(1).normal(size=(x.shape[0], 4, D)).astype(np.float32) * 10
@@ -130,7 +135,7 @@ def test_parameter_names_and_shapes():
       'layer_1': {'input': {'kernel': (5, 12), 'bias': (12,)}, 'recurrence': {'recurrent_kernel': (3, 12)}},
   }
   # Keras' unit_forget_bias: the forget-gate quarter of the bias starts at 1.
-  bias = jax.jit(recurrent.LSTMLayer(5).init)(jax.random.key(0), x, mask)['params']['input']['bias']
+  bias = _jit(recurrent.LSTMLayer(5).init)(jax.random.key(0), x, mask)['params']['input']['bias']
   np.testing.assert_array_equal(bias, np.repeat([0.0, 1.0, 0.0, 0.0], 5))
   gru = jax.eval_shape(recurrent.RecurrentStack('gru', (5,)).init, jax.random.key(0), x, mask)['params']
   assert jax.tree_util.tree_map(jnp.shape, gru) == {
@@ -155,7 +160,7 @@ def test_matches_keras_layer(kind, batch):
   layer = recurrent.LSTMLayer(SIZES[0]) if kind == 'lstm' else recurrent.GRULayer(SIZES[0])
   variables = _init(layer, x, mask, 3)
   p = variables['params']
-  carry, y = jax.jit(layer.apply)(variables, x, mask)
+  carry, y = _jit(layer.apply)(variables, x, mask)
   if kind == 'lstm':
     ref = keras.layers.LSTM(SIZES[0], return_sequences=True, return_state=True)
     ref.build((None, None, D))

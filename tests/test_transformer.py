@@ -11,6 +11,11 @@ from cforce.models import transformer
 D = 7   # odd on purpose: the shape stream's model dimension is 2048 + 1 (the tip angle)
 
 
+def _jit(fn, **kwargs):
+  """jax.jit without LLVM optimisation: these tiny networks run a few times, so compiling dominates."""
+  return jax.jit(fn, compiler_options={'xla_backend_optimization_level': 0}, **kwargs)
+
+
 def _random_params(variables, seed):
   rng = np.random.default_rng(seed)
   return jax.tree_util.tree_map(lambda a: (0.5 * rng.normal(size=a.shape)).astype(np.float32), variables)
@@ -53,7 +58,7 @@ def setup():
   mask = np.arange(6)[None] < lengths[:, None]
   model = transformer.TransformerDecoder(num_layers=1, num_heads=1, mlp_dim=2)
   variables = _random_params(jax.eval_shape(model.init, jax.random.key(0), x, mask), 1)
-  return model, variables, x, mask, lengths, jax.jit(model.apply)
+  return model, variables, x, mask, lengths, _jit(model.apply)
 
 
 def test_matches_numpy_decoder(setup):
@@ -93,7 +98,7 @@ def test_non_causal_sees_the_future(setup):
   model = transformer.TransformerDecoder(causal=False)
   x2 = x.copy()
   x2[0, 5] += 3.0
-  apply = jax.jit(model.apply)
+  apply = _jit(model.apply)
   y, y2 = apply(variables, x, mask), apply(variables, x2, mask)
   assert np.abs(y2[0, 0] - y[0, 0]).max() > 1e-4
   # …but still not padded frames.
@@ -116,7 +121,7 @@ def test_dropout_needs_rng_and_changes_output(setup):
   _, _, x, mask, _, _ = setup
   model = transformer.TransformerDecoder(dropout=0.5)
   variables = _random_params(jax.eval_shape(model.init, jax.random.key(0), x, mask), 3)
-  apply = jax.jit(model.apply, static_argnames='train')
+  apply = _jit(model.apply, static_argnames='train')
   y_eval = apply(variables, x, mask, train=False)
   y_a = apply(variables, x, mask, train=True, rngs={'dropout': jax.random.key(1)})
   y_b = apply(variables, x, mask, train=True, rngs={'dropout': jax.random.key(2)})
