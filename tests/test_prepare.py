@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -242,3 +243,24 @@ def test_simulated_sequences(tmp_path):
     # ViBe from the background plate finds the catheter: some, but not most, of the window.
     assert 0.01 < np.mean(g["shape"].any(-1)) < 0.6
   assert dataset.dataset_info(out)["angle_missing"] == {"sim_0": 0, "sim_1": 0}
+
+
+@pytest.mark.parametrize("flow_scale", [1.0, 0.5])
+def test_flow_is_in_px_of_the_crop_at_any_flow_scale(raw, monkeypatch, flow_scale):
+  # A known flow of (1, -0.5) px of whatever grid TV-L1 runs on: at flow_scale 0.5 that is (2, -1)
+  # px of the 160 x 120 frame, and the 160 px wide letterboxed window maps to S px.
+  seen = []
+
+  def constant_flow(frame0, frame1, **params):
+    seen.append(frame0.shape)
+    return jnp.broadcast_to(jnp.asarray([1.0, -0.5], jnp.float32), frame0.shape + (2,))
+
+  params = prep.make_params(image_size=S, flow_bound=BOUND, flow_scale=flow_scale, tvl1_params=TVL1)
+  monkeypatch.setattr(prep.tvl1, "tvl1_flow", constant_flow)
+  rec = load_recording(raw / "seq_a")
+  example, _ = prep.compute_example(rec, params)
+  assert seen == [(round(120 * flow_scale), round(160 * flow_scale))] * (rec.num_frames - 1)
+  want = np.array([1.0, -0.5]) / flow_scale * S / 160
+  inside = example["flow"][1:, 6:-6, 2:-2]  # rows 4..28 of the 32 px window hold the frame
+  np.testing.assert_array_equal(inside, np.broadcast_to(np.asarray(flow_encoding.encode(want, BOUND)),
+                                                        inside.shape))
