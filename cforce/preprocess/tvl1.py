@@ -127,33 +127,46 @@ def _warp_bicubic(flat: jax.Array, u1: jax.Array, u2: jax.Array) -> jax.Array:
   """
   h, w = u1.shape
   wp = w + 2 * _WARP_PAD
-  mx = jnp.arange(w, dtype=jnp.float32)[None, :] + u1
-  my = jnp.arange(h, dtype=jnp.float32)[:, None] + u2
-  x0, y0 = jnp.floor(mx), jnp.floor(my)
-  wx, wy = _cubic_weights(mx - x0), _cubic_weights(my - y0)
-  # A window starting at x0 - 1 <= -4 or x0 - 1 >= W lies outside the frame: clamping it there keeps
-  # it in the zero border, so no tap needs a mask.
-  x0 = jnp.clip(x0.astype(jnp.int32), -3, w + 1) + (_WARP_PAD - 1)
-  y0 = jnp.clip(y0.astype(jnp.int32), -3, h + 1) + (_WARP_PAD - 1)
-  base = y0 * wp + x0
 
-  def plane(c):
-    out = 0
-    for j in range(4):
-      row = 0
-      for i in range(4):
-        row = row + wx[i] * flat[c].at[base + (j * wp + i)].get(mode='promise_in_bounds')
-      out = out + wy[j] * row
-    return out
+  def taps():
+    mx = jnp.arange(w, dtype=jnp.float32)[None, :] + u1
+    my = jnp.arange(h, dtype=jnp.float32)[:, None] + u2
+    x0, y0 = jnp.floor(mx), jnp.floor(my)
+    # A window starting at x0 - 1 <= -4 or x0 - 1 >= W lies outside the frame: clamping it there
+    # keeps it in the zero border, so no tap needs a mask.
+    x0i = jnp.clip(x0.astype(jnp.int32), -3, w + 1) + (_WARP_PAD - 1)
+    y0i = jnp.clip(y0.astype(jnp.int32), -3, h + 1) + (_WARP_PAD - 1)
+    return y0i * wp + x0i, jnp.stack(_cubic_weights(mx - x0)), jnp.stack(_cubic_weights(my - y0))
+
+  base, wx, wy = _materialised(taps, u1[0, 0])
 
   def planes():
-    return jnp.stack([plane(c) for c in range(flat.shape[0])])
+    out = []
+    for c in range(flat.shape[0]):
+      acc = 0
+      for j in range(4):
+        row = 0
+        for i in range(4):
+          row = row + wx[i] * flat[c].at[base + (j * wp + i)].get(mode='promise_in_bounds')
+        acc = acc + wy[j] * row
+      out.append(acc)
+    return jnp.stack(out)
 
-  # XLA inlines the 16-tap sums into every consumer (and drops optimization barriers), which makes
-  # the per-warp set-up several times slower; a conditional's result is always materialised. The
-  # predicate is false only for a NaN flow, whose warp is NaN anyway.
-  return jax.lax.cond(u1[0, 0] == u1[0, 0], planes,
-                      lambda: jnp.full((flat.shape[0], h, w), jnp.nan, jnp.float32))
+  return _materialised(planes, u1[0, 0])
+
+
+def _materialised(fn, probe: jax.Array):
+  """fn()'s result, computed once into buffers.
+
+  XLA inlines cheap producers into each of their consumers (and drops optimization barriers): the
+  tap positions and weights would be recomputed for every tap, and the 16-tap sums for every user
+  of a warped plane, several times the cost of the warp. A conditional's result is always
+  materialised. `probe` (a float scalar) is only NaN for a NaN flow, whose warp is NaN anyway.
+  """
+  def fallback():
+    return jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan if s.dtype == jnp.float32 else 0, s.dtype),
+                        jax.eval_shape(fn))
+  return jax.lax.cond(probe == probe, fn, fallback)
 
 
 # --------------------------------------------------------------------------------------------------
