@@ -120,12 +120,12 @@ def test_catheter_stands_out_from_background(recs):
 
 
 def _probe(**over) -> mechanics.Sequence:
-  base = dict(duration_s=0.0, exit_xy=(50.0, -8.0), shaft_angle_deg=202.0, shaft_mm=3.0,
+  base = dict(duration_s=0.0, exit_xy=(50.0, -20.0), shaft_angle_deg=170.0, shaft_mm=3.0,
               tissue_angle_deg=-22.0, amplitude_mm=0.0, frequency_hz=0.1, knob_offset_mm=3.0,
               insertion_mm=0.0, insertion_hz=0.05, insertion_phase=0.0, actuator_lag_s=0.05,
               dead_zone_mm=0.0, backlash_mm=0.0, gap_mm=0.0, stage_speed_mm_s=0.0,
-              stage_latency_s=0.0, contact_along_mm=0.0, k_n=0.16, hc_damping=1.0, k_t=0.15,
-              mu_s=1.1, mu_k=0.9, noise_n=0.0, bias_n=(0.0, 0.0))
+              stage_latency_s=0.0, contact_along_mm=0.0, k_n=0.16, hc_damping=0.25, k_t=2.0,
+              mu_s=0.7, mu_k=0.6, noise_n=0.0, bias_n=(0.0, 0.0))
   base.update(over)
   return mechanics.Sequence(**base)
 
@@ -143,14 +143,18 @@ def _run_probe(seq: mechanics.Sequence, preload_mm: float = 0.4) -> mechanics.Tr
                                       surface_origin=tuple(origin))
 
 
+def _at(tr: mechanics.Trajectory, t: float) -> int:
+  return int(round(t / mechanics.STEP_S))
+
+
 def test_hysteresis_loading_vs_unloading():
   seq = _probe(duration_s=20.0, amplitude_mm=8.0, frequency_hz=0.05)
   tr = _run_probe(seq)
-  assert tr.contact[1000:].all()
+  assert tr.contact[_at(tr, 1.0):].all()
   x = tr.tendon_mm
   top = int(np.argmax(x))
-  up = slice(500, top)  # wire pulled in (loading)
-  down = slice(top, 19500)  # released (unloading)
+  up = slice(_at(tr, 0.5), top)  # wire pulled in (loading)
+  down = slice(top, _at(tr, 19.5))  # released (unloading)
   assert np.all(np.diff(x[up]) >= -1e-9) and np.all(np.diff(x[down]) <= 1e-9)
   for level in (6.0, 8.0, 9.0):
     i = up.start + int(np.argmin(np.abs(x[up] - level)))
@@ -163,21 +167,23 @@ def test_hysteresis_loading_vs_unloading():
 def test_pressing_gives_negative_fz_and_grows_with_pull():
   seq = _probe(duration_s=10.0, amplitude_mm=8.0, frequency_hz=0.05)
   tr = _run_probe(seq)
-  fz = tr.force[::100, 1]
-  assert np.all(fz[5:] < 0)
+  assert np.all(tr.force[_at(tr, 0.05):, 1] < 0)
   # More wire pull presses harder: Fz at the top of the stroke well below its start.
-  assert tr.force[-1, 1] < tr.force[500, 1] - 0.05
+  assert tr.force[-1, 1] < tr.force[_at(tr, 0.5), 1] - 0.05
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])
 def test_tangential_sign_follows_image_x(direction):
-  """Dragging the stuck tip towards +image x pulls the phantom that way: Fx > 0 (and vice versa)."""
+  """A tip sliding towards +image x drags the phantom that way: Fx > 0 (and vice versa)."""
+  # Inserting the body (direction +1) pushes the tip along the sheath axis, towards −image x.
   seq = _probe(duration_s=2.0, insertion_mm=direction * 0.8, insertion_hz=0.1)
   tr = _run_probe(seq, preload_mm=0.8)
   cath = mechanics.Catheter()
-  x0 = render.to_px(mechanics.chain(cath, seq, tr.q[300])[-1], 0.09)[0]
+  i = _at(tr, 0.6)
+  x0 = render.to_px(mechanics.chain(cath, seq, tr.q[i])[-1], 0.09)[0]
   x1 = render.to_px(mechanics.chain(cath, seq, tr.q[-1])[-1], 0.09)[0]
-  dfx = tr.force[-1, 0] - tr.force[300, 0]
-  assert tr.contact[300:].all()
-  assert abs(x1 - x0) > 1.0 and abs(dfx) > 0.005
-  assert np.sign(dfx) == np.sign(x1 - x0)
+  assert tr.contact[i:].all()
+  assert abs(x1 - x0) > 5.0
+  assert np.sign(x1 - x0) == -direction
+  fx = tr.force[i:, 0]
+  assert np.all(np.sign(fx) == np.sign(x1 - x0)) and np.abs(fx).min() > 0.003

@@ -55,7 +55,7 @@ def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Traject
   phi = math.radians(seq.tissue_angle_deg)
   t = np.array([math.cos(phi), math.sin(phi)])
   n = np.array([-math.sin(phi), math.cos(phi)])
-  idx = np.round(draw.frame_times / 1e-3).astype(int)
+  idx = np.round(draw.frame_times / mechanics.STEP_S).astype(int)
   s_px = draw.mm_per_px
   for i in idx:
     pts = mechanics.chain(cath, seq, traj.q[i])
@@ -79,6 +79,21 @@ def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Traject
   return True
 
 
+def simulate_physics(rng: np.random.Generator, num_frames: int,
+                     cath: mechanics.Catheter = mechanics.Catheter()
+                     ) -> tuple[presets.Draw, mechanics.Trajectory]:
+  """Draws a valid rig set-up and integrates its mechanics (the first half of simulate_sequence)."""
+  for _ in range(_MAX_TRIES):
+    draw = presets.draw_sequence(rng, num_frames)
+    seq = draw.mech
+    n_log = int(math.floor(seq.duration_s * mechanics.LOG_RATE_HZ + 1e-9)) + 1
+    noise = rng.normal(0.0, seq.noise_n, (n_log, 2))
+    traj = mechanics.simulate_mechanics(cath, seq, noise)
+    if _valid(cath, draw, traj):
+      return draw, traj
+  raise RuntimeError(f"no valid rig set-up in {_MAX_TRIES} draws")
+
+
 def simulate_sequence(rng: np.random.Generator, num_frames: int,
                       cath: mechanics.Catheter = mechanics.Catheter()) -> SimulatedSequence:
   """Simulates and renders one sequence.
@@ -92,17 +107,8 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
     Frames (T, 480, 640, 3) uint8 RGB, frame times, the 100 Hz force log (Fx, Fz) N of the tip on
     the phantom in the phantom frame (see mechanics), metadata, background plate and ground truth.
   """
-  for _ in range(_MAX_TRIES):
-    draw = presets.draw_sequence(rng, num_frames)
-    seq = draw.mech
-    n_log = int(math.floor(seq.duration_s * mechanics.LOG_RATE_HZ + 1e-9)) + 1
-    noise = rng.normal(0.0, seq.noise_n, (n_log, 2))
-    traj = mechanics.simulate_mechanics(cath, seq, noise)
-    if _valid(cath, draw, traj):
-      break
-  else:
-    raise RuntimeError(f"no valid rig set-up in {_MAX_TRIES} draws")
-
+  draw, traj = simulate_physics(rng, num_frames, cath)
+  seq = draw.mech
   s_px = draw.mm_per_px
   pad = int(math.ceil(4.0 + traj.held_stage_mm / s_px)) + 20
   scene = render.Scene(
@@ -124,7 +130,7 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
   tip_axis = np.empty(T, np.float32)
   tip_xy = np.empty((T, 2), np.float32)
   contact = np.empty(T, bool)
-  idx = np.round(draw.frame_times / 1e-3).astype(int)
+  idx = np.round(draw.frame_times / mechanics.STEP_S).astype(int)
   empty_cache: dict[float, np.ndarray] = {}
   for k, i in enumerate(idx):
     joints = mechanics.chain(cath, seq, traj.q[i])

@@ -4,33 +4,43 @@ Model (all lengths mm, forces N, moments N·mm, time s; world frame x right, y u
 
 * Catheter. A pseudo-rigid-body 3R model of the deflectable distal section (Su 2009: four rigid
   links of lengths 0.10/0.35/0.40/0.15 of the section, three torsional springs with stiffness
-  coefficients 3.51/2.99/2.58 · EI/L). The last link carries the 4 mm tip electrode, so the tip
-  axis is exactly the last link's direction. The distal section hangs off a straight proximal
-  shaft that leaves the sheath at a fixed exit point; the shaft's base slides along the sheath axis
-  by `s` (insert/withdraw), held by an axial spring (the body's flexure in the sheath) whose rest
-  point is pulled back by tendon tension (the body shortens under the tendon's compression).
-  Generalised coordinates q = (θ1, θ2, θ3, s); a joint angle is positive when it bends the section
-  counter-clockwise, towards the pull-wire. (The rig's sheath comes in from the right of the image,
-  so pulling the wire curls the tip down onto the phantom and back towards the sheath.)
+  coefficients 3.51/2.99/2.58 · EI/L). It was chosen over a discretised elastica because three
+  joints reproduce the large-deflection tip pose of a cantilever within a few per cent at a cost
+  that lets the whole dataset be integrated in pure Python. The last link carries the 4 mm tip
+  electrode, so the tip axis is exactly the last link's direction. The section hangs off a straight
+  proximal shaft that leaves the sheath at a fixed exit point; the shaft's base slides along the
+  sheath axis by `s` (insert/withdraw), held by an axial spring (the body's flexure in the sheath)
+  whose rest point is pulled back a little by tendon tension and drifts slowly (the operator's
+  insert/withdraw). Generalised coordinates q = (θ1, θ2, θ3, s); a joint angle is positive when it
+  bends the section counter-clockwise, towards the pull-wire. The sheath comes in from the right of
+  the image roughly along the phantom surface, so pulling the wire curls the tip down onto the
+  tissue and drags it towards the sheath (+X), releasing it drags it back (−X).
 * Tendon. Tension T = k_T · max(0, x_t − r Σθ): the coil-sheathed pull-wire is a compliant
-  transmission, so the tension follows the knob almost like a force source; it acts as the moment
-  T·r on every joint. The knob is driven by a linear stage modelled as a first-order lag with a
-  dead zone, and the knob-to-wire transmission has backlash (a play operator).
+  transmission, so the tension follows the knob almost like a force source (≈ 0.95 N per mm of
+  knob, about 12 N at the full 12.5 mm); it acts as the moment T·r on every joint. The knob is
+  driven by a linear stage modelled as a first-order lag with a dead zone, and the knob-to-wire
+  transmission has backlash (a play operator).
 * Contact. The tip is a sphere of radius R at the distal end; the phantom is a half-plane whose
   surface line has orientation φ (−37°…−10°) and is carried upward by the force-sensor stage.
-  Normal force is Hunt–Crossley (Hertz k_n δ^1.5 with rate-dependent dissipation λ δ^1.5 δ̇, as
-  for a sphere on Ecoflex 00-30). Tangential force is an elasto-plastic (bristle) Coulomb model:
-  the tissue shears elastically with stiffness k_t about an anchor until |F_t| reaches μ_s N
-  (stick), then slides at μ_k N (slip) until the motion reverses. The anchor is state, so the
-  force depends on the history (hysteresis), not on the current shape alone. Rolling of the tip
-  moves the material contact point by R·Δψ.
+  Normal force is Hunt–Crossley, N = k_n δ^1.5 (1 + λ δ̇) ≥ 0 (Hertz for a 1 mm sphere on
+  Ecoflex 00-30, with rate-dependent dissipation). Tangential force is an elasto-plastic (bristle)
+  Coulomb model in the phantom's frame: the tissue shears elastically with stiffness k_t about an
+  anchor until |F_t| reaches μ_s N (stick), then slides at μ_k N (slip) until the motion reverses.
+  The anchor is state, so the force depends on the history (hysteresis), not on the current shape
+  alone. Rolling of the tip moves the material contact point by R·Δψ.
 * Dynamics. Joints and the slide carry viscous damping (the polymer and the sheath), making the
   system overdamped: D q̇ = Q(q, t). It is integrated with the linearly implicit Euler method
-  (stable for the stiff contact) at 1 kHz; the tangential anchor is updated after each step by
-  return mapping onto the friction cone.
+  (stable for the stiff contact) at STEP_S = 5 ms (two steps per force-log sample); the contact's
+  dissipation enters the implicit damping matrix and the tangential anchor is updated after each
+  step by return mapping onto the friction cone. Damping, actuator lag, dead zone and the
+  Hunt–Crossley term give the force a rate-dependent (dynamic) component.
 * Stage. The phantom starts a small random gap below the tip and rises at a random speed. When the
   measured (noisy) net force exceeds the detection threshold (0.03 N), the stage stops after a
-  random controller latency and is then held.
+  random controller latency (< 0.5 s) and is then held. Its overshoot sets the static preload.
+
+Calibration: EI, k_T, the friction and stiffness ranges (presets.draw_sequence) and the stage's
+overshoot were tuned so the `paper` preset's frame-synchronised force statistics fall within a
+factor 1.5 of the paper's Table I; the outputs are not rescaled.
 
 Force convention (what the rig's sensor reports): the force exerted by the tip ON THE PHANTOM,
 in the phantom frame. Z is the surface normal pointing out of the tissue towards the catheter
@@ -50,19 +60,20 @@ PRB_K = (3.51, 2.99, 2.58)  # joint stiffness coefficients, times EI/L
 
 DETECT_THRESHOLD_N = 0.03
 LOG_RATE_HZ = 100.0
+STEP_S = 5e-3  # integration step
 
 
 @dataclasses.dataclass(frozen=True)
 class Catheter:
   """The catheter and its actuation (fixed for the rig)."""
   section_mm: float = 30.0  # deflectable distal section length L
-  bending_stiffness: float = 60.0  # EI, N·mm²
+  bending_stiffness: float = 140.0  # EI, N·mm² (polymer tube with braid and flat wire)
   tendon_offset_mm: float = 0.7  # pull-wire offset from the neutral axis r
-  tendon_stiffness: float = 0.4  # k_T, N/mm (wire + coil + body compliance)
-  joint_damping: float = 0.3  # N·mm·s/rad
+  tendon_stiffness: float = 0.95  # k_T, N/mm (wire + coil + body compliance)
+  joint_damping: float = 0.7  # N·mm·s/rad (≈ 0.05 s time constant for free bending)
   shaft_stiffness: float = 0.3  # axial spring of the body in the sheath, N/mm
   shaft_damping: float = 0.05  # N·s/mm
-  shortening: float = 0.03  # rest-point pull-back per unit tension, mm/N × k_s
+  shortening: float = 0.01  # axial pull-back of the body per newton of tension (force ratio)
   tip_radius_mm: float = 1.0
 
   @property
@@ -128,7 +139,7 @@ class Trajectory:
   """Simulated mechanics.
 
   Attributes:
-    t: (M,) float64 s, internal steps (1 kHz).
+    t: (M,) float64 s, internal steps of STEP_S.
     q: (M, 4) float64 (θ1, θ2, θ3 rad, s mm).
     stage_mm: (M,) float64 stage rise.
     force: (M, 2) float64 true (Fx, Fz) N on the phantom, phantom frame.
@@ -180,7 +191,7 @@ def chain(cath: Catheter, seq: Sequence, q) -> np.ndarray:
 
 
 class _Model:
-  """Evaluates the generalised forces of one sequence; scalar Python for speed in the 1 kHz loop."""
+  """Evaluates the generalised forces of one sequence; scalar Python for speed in the step loop."""
 
   def __init__(self, cath: Catheter, seq: Sequence):
     self.l = cath.links
@@ -219,7 +230,7 @@ class _Model:
     return cx, cy, p3, jac
 
 
-def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: float = 1e-3,
+def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: float = STEP_S,
                        settle_s: float = 1.5, stage_enabled: bool = True,
                        surface_origin: tuple[float, float] | None = None) -> Trajectory:
   """Integrates one sequence.
@@ -370,9 +381,10 @@ def _free_step(m: _Model, q, x_t: float, s_rest: float, dt: float):
   return [q[i] + dq[i] for i in range(4)]
 
 
-def _material_u(m: _Model, cx: float, cy: float, p3: float) -> float:
-  """Tangential coordinate of the material point of the tip at the contact (rolling included)."""
-  return cx * m.tx + cy * m.ty + m.R * p3
+def _material_u(m: _Model, cx: float, cy: float, p3: float, ox: float, oy: float) -> float:
+  """Tangential slip coordinate: the tip's material contact point (rolling included) relative to
+  the phantom's surface point (ox, oy), which moves with the stage."""
+  return (cx - ox) * m.tx + (cy - oy) * m.ty + m.R * p3
 
 
 def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequence, dt):
@@ -392,7 +404,7 @@ def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequ
     hu = [jx * tx + jy * ty + (R if i < 3 else 0.0) for i, (jx, jy) in enumerate(jac)]  # ∂u/∂q
     sq = math.sqrt(delta)
     normal = seq.k_n * delta * sq
-    u = _material_u(m, cx, cy, p3)
+    u = _material_u(m, cx, cy, p3, ox, oy)
     if anchor is None:
       anchor = u
     ft = -seq.k_t * (u - anchor)
@@ -415,18 +427,18 @@ def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequ
   delta_new = R - ((cx - ox) * nx + (cy - oy) * ny)
   if delta_new <= 0.0:
     return q, None, False, 0.0, 0.0
-  u = _material_u(m, cx, cy, p3)
+  u = _material_u(m, cx, cy, p3, ox, oy)
   if anchor is None:
     anchor = u
   elastic = seq.k_n * delta_new * math.sqrt(delta_new)
   rate = (delta_new - max(delta, 0.0)) / dt
   normal = max(0.0, elastic * (1.0 + seq.hc_damping * rate))
   ft = -seq.k_t * (u - anchor)
-  limit = (seq.mu_k if slipping else seq.mu_s) * elastic
+  limit = (seq.mu_k if slipping else seq.mu_s) * normal
   if abs(ft) > limit:
-    ft = math.copysign(seq.mu_k * elastic, ft)
+    ft = math.copysign(seq.mu_k * normal, ft)
     anchor = u + ft / seq.k_t
     slipping = True
-  elif slipping and abs(ft) < seq.mu_k * elastic * 0.999:
+  elif slipping and abs(ft) < seq.mu_k * normal * 0.999:
     slipping = False
   return q, anchor, slipping, -ft, -normal

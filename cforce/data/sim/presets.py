@@ -12,6 +12,7 @@ from cforce.data.sim import render
 
 FREQUENCIES_HZ = (0.02, 0.05, 0.1, 0.15, 0.2, 0.25)
 MAX_STROKE_MM = 12.5
+MAX_PREPULL_MM = 4.0  # knob rest position: wire slack taken up before the stroke
 TISSUE_ANGLE_RANGE_DEG = (-37.0, -10.0)
 FRAME_PERIOD_S = 0.1
 FRAME_JITTER_S = 0.0015  # STD of the camera timestamp jitter
@@ -86,16 +87,24 @@ def draw_sequence(rng: np.random.Generator, num_frames: int) -> Draw:
   frame_times = t0 + FRAME_PERIOD_S * np.arange(num_frames) + jitter
   duration = float(frame_times[-1]) + 0.05
   amplitude = rng.uniform(0.0, MAX_STROKE_MM)
-  mu_s = rng.uniform(0.9, 1.3)
+  mu_s = rng.uniform(0.55, 0.85)
+  tissue = rng.uniform(*TISSUE_ANGLE_RANGE_DEG)
+  # The sheath leads the catheter in from the right roughly along the phantom surface, a little
+  # steeper, so pulling the wire curls the tip down onto the tissue (tip-on contact).
+  shaft_angle = 180.0 + tissue + rng.uniform(0.0, 25.0)
+  exit_x = width_mm - rng.uniform(5.0, 8.0)
+  height_mm = render.HEIGHT * mm_per_px
+  tip_y = -rng.uniform(0.45, 0.6) * height_mm
+  exit_y = tip_y - 33.0 * math.sin(math.radians(shaft_angle)) + 3.0
   mech = mechanics.Sequence(
       duration_s=duration,
-      exit_xy=(width_mm - rng.uniform(5.0, 8.0), -rng.uniform(6.0, 10.0)),
-      shaft_angle_deg=rng.uniform(195.0, 212.0),
+      exit_xy=(exit_x, min(exit_y, -4.0)),
+      shaft_angle_deg=shaft_angle,
       shaft_mm=rng.uniform(2.0, 4.0),
-      tissue_angle_deg=rng.uniform(*TISSUE_ANGLE_RANGE_DEG),
+      tissue_angle_deg=tissue,
       amplitude_mm=amplitude,
       frequency_hz=float(rng.choice(FREQUENCIES_HZ)),
-      knob_offset_mm=rng.uniform(0.0, MAX_STROKE_MM - amplitude),
+      knob_offset_mm=rng.uniform(0.0, min(MAX_STROKE_MM - amplitude, MAX_PREPULL_MM)),
       insertion_mm=rng.uniform(0.0, 0.4),
       insertion_hz=rng.uniform(0.02, 0.1),
       insertion_phase=rng.uniform(0.0, 2 * math.pi),
@@ -103,16 +112,16 @@ def draw_sequence(rng: np.random.Generator, num_frames: int) -> Draw:
       dead_zone_mm=rng.uniform(0.01, 0.04),
       backlash_mm=rng.uniform(0.1, 0.4),
       gap_mm=rng.uniform(0.1, 1.0),
-      stage_speed_mm_s=rng.uniform(1.0, 3.0),
-      stage_latency_s=rng.uniform(0.1, 0.4),
+      stage_speed_mm_s=rng.uniform(3.0, 4.0),
+      stage_latency_s=rng.uniform(0.25, 0.5),
       contact_along_mm=0.0,
       k_n=rng.uniform(0.12, 0.2),
-      hc_damping=rng.uniform(0.5, 1.5),
-      k_t=rng.uniform(0.1, 0.2),
+      hc_damping=rng.uniform(0.1, 0.4),
+      k_t=rng.uniform(1.5, 3.0),
       mu_s=mu_s,
-      mu_k=mu_s * rng.uniform(0.7, 0.9),
-      noise_n=rng.uniform(0.002, 0.003),
+      mu_k=mu_s * rng.uniform(0.8, 0.95),
+      noise_n=rng.uniform(0.003, 0.004),
       bias_n=tuple(rng.normal(0.0, 0.001, 2)),
   )
   return Draw(mech=mech, mm_per_px=mm_per_px, frame_times=frame_times,
-              slab_left_mm=rng.uniform(4.0, 8.0))
+              slab_left_mm=rng.uniform(6.0, 14.0))
