@@ -126,8 +126,8 @@ def test_conservative_update_and_propagation_by_construction():
 def test_update_rate_is_one_over_subsampling():
   plate = np.full((96, 128, 3), 100, np.uint8)
   frame = np.full_like(plate, 105)
-  state = vibe.init(jax.random.key(0), plate)
-  state, _ = vibe.step(state, frame, jax.random.key(7))
+  state = jax.jit(vibe.init)(jax.random.key(0), plate)
+  state, _ = step(state, frame, jax.random.key(7))
   s = np.moveaxis(np.asarray(state.samples), 1, -1)[:, 1:-1, 1:-1]
   changed = (s == 105).all(-1).sum(0)
   assert changed.max() <= 2  # at most one own and one pulled sample per frame
@@ -145,19 +145,16 @@ def test_run_matches_steps_and_vmaps_over_sequences():
     for t in range(6):
       frames[k, t, 5 + 3 * t:15 + 3 * t, 10 + 2 * k:25 + 2 * k] = 240
   keys = jax.random.split(jax.random.key(0), 2)
-  run = functools.partial(vibe.run, subsampling=2)
+  run = functools.partial(vibe.run, subsampling=2, num_samples=8)
   batched = np.asarray(jax.vmap(run)(keys, frames, plates))
   for k in range(2):
     np.testing.assert_array_equal(batched[k], np.asarray(run(keys[k], frames[k], plates[k])))
   # The scan equals stepping by hand with the same key schedule.
   init_key, scan_key = jax.random.split(keys[0])
-  state = vibe.init(init_key, plates[0], subsampling=2)
+  state = vibe.init(init_key, plates[0], subsampling=2, num_samples=8)
   for t, key in enumerate(jax.random.split(scan_key, 6)):
     state, mask = step(state, frames[0, t], key)
     np.testing.assert_array_equal(np.asarray(mask), batched[0, t])
-  # Without a plate the first frame initialises the model and is all background.
-  first = np.asarray(run(keys[0], frames[0]))
-  assert not first[0].any()
 
 
 def test_rejects_non_uint8_frames():
@@ -189,6 +186,9 @@ def test_foreground_matches_the_simulated_catheter(simulated):
     truth = seq.truth['mask']
     plate = np.asarray(vibe.run(jax.random.key(0), seq.frames, seq.background))
     first = np.asarray(vibe.run(jax.random.key(0), seq.frames))
+    # Initialised from frame 0 (samples from its pixels' 8-neighbours): only sharp edges, where no
+    # two neighbours lie within the radius, are foreground in frame 0 itself.
+    assert first[0].mean() < 0.01, first[0].mean()
     plate_iou, first_iou = iou(plate, truth)[settled], iou(first, truth)[settled]
     print(f'ViBe IoU after warm-up: plate init min {plate_iou.min():.3f} mean {plate_iou.mean():.3f}; '
           f'first-frame init mean {first_iou.mean():.3f}')

@@ -6,27 +6,36 @@ Model: every pixel keeps `num_samples` past colour samples. A pixel is backgroun
 Choices (the paper's where it is explicit):
 
 * Colour distance: Euclidean in the frame's colour space (RGB for (H, W, 3) frames, the gray level for
-  (H, W, 1)); a sample matches when `sum_c (v_c - s_c)^2 < radius^2` (strict, as the paper's Algorithm 1
-  `distance < R`). Computed exactly in small integers: per-channel |v_c - s_c| in uint8, clipped at
-  `radius` (a clipped channel alone reaches radius^2, so clipping never changes the answer), squared and
-  summed in uint16 (int32 when 3 * radius^2 does not fit).
-* Initialisation (`init`): each sample of pixel x is the value of a random 8-neighbour of x (the paper's
-  Section IV-B; edge pixels clamp to the image) of the initialising image: the recording's background
-  plate when it has one, else the first frame.
-* Update, conservative: only background pixels update. With probability 1/`subsampling` a background
-  pixel writes its colour over one of its own samples chosen at random.
-* Spatial propagation without write conflicts: the paper lets a background pixel p write its colour into
-  the model of a random 8-neighbour q, so several p may hit the same q. Here every pixel q instead pulls:
-  with probability 1/`subsampling` it picks one random 8-neighbour p and, if p is background in this
-  frame, writes p's colour over a random sample of its own model. Each ordered pair (p, q) still
-  transfers with probability 1 / (8 * subsampling) per frame, exactly as in the push form, but q receives
-  at most one value per frame, so the update is a per-pixel select (no scatter). Neighbours outside the
-  image are never background. The own write wins over the pulled one if both pick the same sample.
-* Randomness: one `jax.random.bits` call per frame gives two 32-bit seeds; per-pixel draws are a
-  counter-based integer hash (Wellons' lowbias32) of the flat pixel index and a seed, a few uint32 ops
-  per pixel. Fields: 16 bits -> update lottery (probability 1/subsampling, exact for powers of two,
-  otherwise within 2^-16), the rest -> sample index (multiply-shift, bias < N / 2^13) and direction.
+  (H, W) ones); a sample matches when `sum_c (v_c - s_c)^2 < radius^2` (strict, as the paper's
+  Algorithm 1 `distance < R`). Computed exactly in int16: per-channel |v_c - s_c| clipped at `radius`
+  (a clipped channel alone reaches radius^2, so clipping never changes the answer), squared and summed
+  (int32 when 3 * radius^2 does not fit int16).
+* Initialisation (`init`): each sample of pixel x is the value of a random 8-neighbour of x (the
+  paper's Section IV-B; the pixel itself is not a source; edge pixels clamp to the image) in the
+  initialising image: the recording's background plate when it has one, else the first frame.
+* Update, conservative: only background pixels update their own model. With probability
+  1/`subsampling` a background pixel writes its colour over one of its samples.
+* Spatial propagation without write conflicts: the paper lets a background pixel p write its colour
+  into the model of a random 8-neighbour q, so several p may hit the same q. Here every pixel q pulls
+  instead: with probability 1/`subsampling` it picks one random 8-neighbour p and, if p is background
+  in this frame, writes p's colour over one of its own samples. Each ordered pair (p, q) still
+  transfers with probability 1 / (8 * subsampling) per frame, as in the push form, but q receives at
+  most one value per frame, so the update is a per-pixel select (no scatter). Neighbours outside the
+  image are never background. A foreground pixel can receive a background neighbour's colour (that
+  is how ViBe absorbs ghosts) but its own colour never enters any model.
+* Which sample is replaced: the paper draws the sample index per pixel. Here one index is drawn per
+  frame for all own writes and another for all pulled writes, so an update rewrites two sample planes
+  in place instead of selecting over all N planes (the update then costs ~1/15 as much memory
+  traffic). Each pixel's model evolves exactly as in the paper (every write replaces a uniformly
+  random sample, independent of the pixel's history, so sample lifetimes decay exponentially); only
+  the slots of different pixels are correlated, which segmentation, a count over each pixel's own
+  samples, cannot see. If both writes pick the same slot the own write wins.
+* Randomness: one `jax.random.bits` call per frame gives the seeds and the two slots; per-pixel draws
+  are a counter-based integer hash (Wellons' lowbias32) of the flat pixel index and a seed, a few
+  uint32 ops per pixel: 16 bits -> update lottery (probability 1/subsampling, exact for powers of two,
+  otherwise within 2^-16), 3 bits -> the neighbour's direction.
 
+Samples are stored planar, (N, C, H, W) uint8, so each sample's channels are contiguous planes.
 Frames are uint8 (H, W, C); masks are bool (H, W), True for foreground.
 """
 
@@ -129,31 +138,30 @@ def init(key: jax.Array, frame: jax.Array, *, radius: int = RADIUS, subsampling:
   return VibeState(samples=samples, radius=radius, subsampling=subsampling, min_matches=min_matches)
 
 
-def _count_matches(samples: jax.Array, frame: jax.Array, radius: int, chunk: int = 6) -> jax.Array:
-  """(H, W) int16 number of samples (N, C, H, W) within the sphere around a (C, H, W) frame."""
+def _count_matches(samples: jax.Array, frame: jax.Array, radius: int, chunk: int = 10) -> jax.Array:
+  """(H, W) uint8 (int32 for N > 255) number of samples (N, C, H, W) within the sphere around a (C, H, W) frame."""
   r = min(int(radius), 256)
   # |v - s| clipped at r: a clipped channel alone reaches r^2, so clipping never changes the answer,
   # and the clipped squares fit int16 for r <= 104 (int32 above).
   wide = jnp.int16 if 3 * r * r < 2 ** 15 else jnp.int32
   f = frame.astype(wide)
 
-  def add(count, group):
-    for n in range(group.shape[0]):
-      d = jnp.clip(group[n].astype(wide) - f, -r, r)
+  def add(count, start):
+    for s in samples[start:start + chunk]:
+      d = jnp.minimum(jnp.abs(s.astype(wide) - f), r)
       # Explicit channel sum: XLA:CPU reductions over a short axis are slow.
       dist2 = functools.reduce(jnp.add, [d[c] * d[c] for c in range(d.shape[0])])
-      count = count + (dist2 < r * r).astype(jnp.int16)
+      count = count + (dist2 < r * r).astype(count.dtype)
     return count
 
-  # The chunks run in a loop so the count is materialised once: unrolled whole, XLA fuses the
-  # 30-sample pass into each consumer of the mask and recomputes it there.
-  n = samples.shape[0]
-  full = n // chunk
-  count = jax.lax.fori_loop(
-      0, full,
-      lambda i, c: add(c, jax.lax.dynamic_slice_in_dim(samples, i * chunk, chunk, axis=0)),
-      jnp.zeros(frame.shape[1:], jnp.int16))
-  return add(count, samples[full * chunk:])
+  # Chunks of samples run as the branches of a switch inside a loop, for two reasons. The loop makes
+  # XLA materialise the count once: unrolled whole, the 30-sample pass is fused into (and recomputed
+  # by) every consumer of the mask. And static slices in the branches: a dynamic slice of the samples
+  # fused into the body defeats vectorisation.
+  branches = [functools.partial(add, start=a) for a in range(0, samples.shape[0], chunk)]
+  count_dtype = jnp.uint8 if samples.shape[0] < 256 else jnp.int32
+  return jax.lax.fori_loop(0, len(branches), lambda i, c: jax.lax.switch(i, branches, c),
+                           jnp.zeros(frame.shape[1:], count_dtype))
 
 
 def segment(state: VibeState, frame: jax.Array) -> jax.Array:
@@ -184,7 +192,7 @@ def step(state: VibeState, frame: jax.Array, key: jax.Array) -> tuple[VibeState,
   own = bg & _lottery(own_bits, state.subsampling)
   direction = _below(pull_bits >> 16, 8, 3)
   pull = _lottery(pull_bits, state.subsampling) & _select_neighbour(bg, direction, fill=False)
-  pulled = _select_neighbour(frame, direction)
+  pulled = _select_neighbour(frame, direction, fill=0)  # outside values are never pulled (bg is False)
 
   samples = state.samples
   plane = jax.lax.dynamic_index_in_dim(samples, pull_slot, 0, keepdims=False)
