@@ -303,7 +303,7 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     image_size: S, side of the square shape and flow images (224 for the paper's ResNets).
     flow_stack: L, steps stacked per flow input at read time (metadata only; 1 = the paper's flow of
       two frames; 10 = the UCF101 two-stream networks' 20-channel input).
-    flow_bound: flow clip bound in px of the S x S crop (flow_encoding.DEFAULT_BOUND = 20).
+    flow_bound: flow clip bound in px of the S x S crop (flow_encoding.DEFAULT_BOUND = 4).
     flow_scale: resolution factor at which TV-L1 runs (1.0 = full resolution, as the paper).
     seed: seed of the ViBe randomness (each recording folds in a hash of its name).
     vibe_params, tvl1_params, tip_angle_params, shape_params: keyword overrides of

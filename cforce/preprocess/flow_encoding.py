@@ -7,8 +7,12 @@ Conventions (shared with cforce.preprocess.tvl1 and the prepared dataset):
   * Encoding (`encode`/`decode`) follows the two-stream UCF101 recipe (Simonyan & Zisserman 2014;
     Feichtenhofer et al. 2016; TSN): clip each component to [-bound, +bound] px and map linearly
     onto 0..255, so 0 px encodes to 128 (127.5 rounded) and the quantisation error of a value inside
-    the bound is at most bound/255 px. DEFAULT_BOUND = 20 px is the bound those UCF101 flow networks
-    were trained with (flow at ~256 px frame height, comparable to the 224 px crops here).
+    the bound is at most bound/255 px. The UCF101 networks used a 20 px bound for human actions;
+    the catheter moves far less: in the simulator (10 Hz, 640 x 480) the tip moves at most ~3 px
+    per frame, ~1 px in a 224 px crop, which a 20 px bound would squeeze into +-6 codes around 128.
+    DEFAULT_BOUND = 4 px (of the crop) spreads that motion over +-32 codes, closer to the code
+    statistics the pretrained flow networks saw, and clips only motion over ~3.5x the
+    simulator's fastest.
   * Stacking (`stack`): the network at step t sees the L most recent steps t-L+1..t (causal, so the
     same input is available in a live estimator), channels interleaved oldest first:
     [x_{t-L+1}, y_{t-L+1}, ..., x_t, y_t] (2L channels), as the UCF101 flow networks take them.
@@ -25,7 +29,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-DEFAULT_BOUND = 20.0
+DEFAULT_BOUND = 4.0
 ZERO_CODE = 128  # encode(0.0) for any bound: round(127.5) with round-half-to-even
 
 
