@@ -306,8 +306,8 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     flow_bound: flow clip bound in px of the S x S crop (flow_encoding.DEFAULT_BOUND = 4).
     flow_scale: resolution factor at which TV-L1 runs (1.0 = full resolution, as the paper).
     seed: seed of the ViBe randomness (each recording folds in a hash of its name).
-    vibe_params, tvl1_params, tip_angle_params, shape_params: keyword overrides of
-      vibe.run, tvl1.tvl1_flow, the tip-angle and the shape-image functions (paper values by default).
+    vibe_params, tvl1_params, tip_angle_params, shape_params: keyword overrides of vibe.init,
+      tvl1.tvl1_flow, tip_angle.tip_angle and shape.shape_images (paper values by default).
     keep_cache: keep <out>/cache after a successful build (lets a later build with more recordings
       reuse the finished ones); False deletes it.
     force: rebuild even when a finished dataset with the same parameters is there.
@@ -336,7 +336,9 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
   cache = out_dir / CACHE_DIR
   cache.mkdir(parents=True, exist_ok=True)
   dataset.remove_incomplete(out_dir)
-  entries = {p.name: cache / f"{p.name}-{_digest(params, prints[p.name])}.npz" for p in rec_dirs}
+  # flow_stack only tells readers how to stack, so it does not key the per-recording work.
+  work = {k: v for k, v in params.items() if k != "flow_stack"}
+  entries = {p.name: cache / f"{p.name}-{_digest(work, prints[p.name])}.npz" for p in rec_dirs}
   todo = [p for p in rec_dirs if not entries[p.name].exists()]
   # Validate every recording still to do before the long work starts, so a bad one fails fast.
   for p in todo:

@@ -154,7 +154,9 @@ def test_rerun_skips_finished_work(raw, prepared, monkeypatch, tmp_path):
   for a, b in zip(dataset.read_all(out), dataset.read_all(prepared)):
     np.testing.assert_array_equal(a["flow"], b["flow"])
 
-  # Another parameter is other work.
+  # Another stacking depth is a new dataset of the same examples; another bound is other work.
+  prep.prepare(raw, out, **{**OPTS, "flow_stack": 5})
+  assert calls == [] and dataset.dataset_info(out)["flow_stack"] == 5
   prep.prepare(raw, out, **{**OPTS, "flow_bound": 2.0})
   assert calls == ["seq_a", "seq_b"]
   assert dataset.dataset_info(out)["flow_bound"] == 2.0
