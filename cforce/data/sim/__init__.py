@@ -110,13 +110,14 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
   draw, traj = simulate_physics(rng, num_frames, cath)
   seq = draw.mech
   s_px = draw.mm_per_px
-  pad = int(math.ceil(4.0 + traj.held_stage_mm / s_px)) + 20
+  pad = int(math.ceil(4.0 + traj.held_stage_mm / s_px)) + 20  # rows the stage layer rises into view
+  backdrop = render.make_backdrop(rng, s_px)
+  stage_rgb, stage_alpha = render.make_stage_layer(rng, s_px, traj.surface_origin, seq.tissue_angle_deg,
+                                                   draw.slab_left_mm, pad)
+  sheath_rgb, sheath_alpha = render.make_sheath_layer(s_px, seq.exit_xy, seq.shaft_angle_deg)
   scene = render.Scene(
-      mm_per_px=s_px,
-      backdrop=render.make_backdrop(rng, s_px),
-      **dict(zip(("stage_rgb", "stage_alpha"), render.make_stage_layer(
-          rng, s_px, traj.surface_origin, seq.tissue_angle_deg, draw.slab_left_mm, pad))),
-      **dict(zip(("sheath_rgb", "sheath_alpha"), render.make_sheath_layer(s_px, seq.exit_xy, seq.shaft_angle_deg))),
+      mm_per_px=s_px, backdrop=backdrop, stage_rgb=stage_rgb, stage_alpha=stage_alpha,
+      sheath_rgb=sheath_rgb, sheath_alpha=sheath_alpha,
       gain=rng.uniform(0.97, 1.03),
       drift_amp=rng.uniform(0.005, 0.015),
       drift_hz=rng.uniform(0.03, 0.2),

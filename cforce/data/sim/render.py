@@ -10,7 +10,8 @@ The scene has four layers, back to front:
   3. the catheter: a dark polymer tube 2 mm (6 Fr) wide with cylindrical shading, a bright metal
      4 mm × 2 mm tip electrode and 1 mm ring electrodes proximal to it;
   4. the static sheath, entering from the right border, which hides the catheter inside it.
-Then a slow global illumination drift (gain within ±1.5 %) and Gaussian sensor noise (σ = 2 levels).
+Then a slow global illumination drift (gain within ±1.5 %) and Gaussian sensor noise (σ = 2 levels,
+truncated at ±2.9σ).
 
 Brightness budget, which the preprocessing relies on: every static or stage-layer pixel stays below
 ~150 grey levels (< 0.6·255) and the tube stays below ~90 with at least ~50 levels of RGB distance to
@@ -22,6 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+
+import statistics
 
 import cv2
 import numpy as np
@@ -39,6 +42,11 @@ _TUBE_SPEC = 38.0
 _METAL_RGB = np.array([188.0, 188.0, 182.0], np.float32)
 _METAL_SPEC = 58.0
 _SHEATH_RGB = np.array([62.0, 86.0, 118.0], np.float32)
+# Sensor noise by inverse-CDF lookup of random bytes: a Gaussian of STD NOISE_SIGMA quantised to 256
+# equiprobable levels (truncated at ±2.9σ), several times cheaper than drawing normals per pixel.
+_NOISE_LUT = NOISE_SIGMA * np.array([statistics.NormalDist().inv_cdf((k + 0.5) / 256) for k in range(256)],
+                                    np.float32)
+_NOISE_LUT.setflags(write=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +97,12 @@ def fold_deg(a: float) -> float:
   elif a > 90.0:
     a -= 180.0
   return a
+
+
+def sensor_noise(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+  """Zero-mean camera noise of STD ≈ NOISE_SIGMA grey levels, float32 of the given shape."""
+  idx = np.frombuffer(rng.bytes(math.prod(shape)), np.uint8).reshape(shape)
+  return np.take(_NOISE_LUT, idx)
 
 
 def _fixed(px: np.ndarray) -> np.ndarray:
@@ -383,18 +397,17 @@ def render_frame(scene: Scene, empty: np.ndarray, cath: CatheterImage, t: float,
   Returns:
     (frame (H,W,3) uint8 RGB, mask (H,W) bool catheter pixels, electrode (H,W) bool).
   """
-  img = empty.copy()
+  gain = np.float32(gain_at(scene, t))
+  img = empty * gain
   x0, y0, x1, y1 = cath.box
-  roi = img[y0:y1, x0:x1]
-  a = cath.alpha[..., None]
   # The sheath is in front of the catheter.
   sheath_a = scene.sheath_alpha[y0:y1, x0:x1, None]
-  vis = a * (1 - sheath_a)
-  bg = empty[y0:y1, x0:x1]
-  roi[:] = bg * (1 - vis) + cath.rgb * vis
-  img *= gain_at(scene, t)
-  img += NOISE_SIGMA * rng.standard_normal(img.shape, dtype=np.float32)
-  frame = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+  vis = cath.alpha[..., None] * (1 - sheath_a)
+  img[y0:y1, x0:x1] = (empty[y0:y1, x0:x1] * (1 - vis) + cath.rgb * vis) * gain
+  img += sensor_noise(rng, img.shape)
+  np.rint(img, out=img)
+  np.clip(img, 0, 255, out=img)
+  frame = img.astype(np.uint8)
   mask = np.zeros((HEIGHT, WIDTH), bool)
   mask[y0:y1, x0:x1] = vis[..., 0] >= 0.5
   electrode = np.zeros((HEIGHT, WIDTH), bool)
@@ -404,5 +417,5 @@ def render_frame(scene: Scene, empty: np.ndarray, cath: CatheterImage, t: float,
 
 def render_plate(scene: Scene, empty: np.ndarray, rng: np.random.Generator) -> np.ndarray:
   """The background plate: the empty scene at base gain with sensor noise, (H, W, 3) uint8."""
-  img = empty * scene.gain + NOISE_SIGMA * rng.standard_normal(empty.shape, dtype=np.float32)
+  img = empty * np.float32(scene.gain) + sensor_noise(rng, empty.shape)
   return np.clip(np.rint(img), 0, 255).astype(np.uint8)
