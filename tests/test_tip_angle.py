@@ -104,18 +104,23 @@ def test_structuring_element_sizes():
 
 @pytest.fixture(scope='module')
 def simulated():
-  return [sim.simulate_sequence(np.random.default_rng(seed), 30) for seed in (21, 22)]
+  # Seed 11's electrode stays within 6 deg of horizontal, where the binary rim's staircase is worst.
+  return [sim.simulate_sequence(np.random.default_rng(seed), 30) for seed in (11, 21)]
 
 
 def test_tip_angle_matches_the_simulator(simulated):
-  errors = []
+  errors = {'coverage': [], 'binary': []}
   for seq in simulated:
-    res = tip_angle.tip_angles(seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px'])
-    assert np.asarray(res.valid).all()
-    errors.append(np.abs(np.asarray(tip_angle.fold_deg(res.angle_deg - seq.truth['tip_angle_deg']))))
-    # The kept component is the simulator's tip electrode.
-    electrode = seq.truth['electrode_mask']
-    assert (np.abs(np.asarray(res.area_px) - electrode.sum((1, 2))) < 0.1 * electrode.sum((1, 2))).all()
-  errors = np.concatenate(errors)
-  print(f'tip angle: {100 * (errors <= 1).mean():.1f} % within 1 deg, median error {np.median(errors):.3f} deg')
-  assert (errors <= 1.0).mean() >= 0.95
+    for name, ramp in [('coverage', tip_angle.EDGE_RAMP), ('binary', None)]:
+      res = tip_angle.tip_angles(seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px'], edge_ramp=ramp)
+      assert np.asarray(res.valid).all()
+      errors[name].append(np.abs(np.asarray(tip_angle.fold_deg(res.angle_deg - seq.truth['tip_angle_deg']))))
+      # The kept component is the simulator's tip electrode.
+      electrode = seq.truth['electrode_mask'].sum((1, 2))
+      assert (np.abs(np.asarray(res.area_px) - electrode) < 0.1 * electrode).all()
+  for name, e in errors.items():
+    e = np.concatenate(e)
+    print(f'tip angle ({name} moments): {100 * (e <= 1).mean():.1f} % within 1 deg, median error '
+          f'{np.median(e):.3f} deg, max {e.max():.2f} deg')
+  assert (np.concatenate(errors['coverage']) <= 1.0).mean() >= 0.95  # the default
+  assert (np.concatenate(errors['binary']) <= 1.5).mean() >= 0.95  # the paper's, near its raster floor

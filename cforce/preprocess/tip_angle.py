@@ -16,7 +16,14 @@ Pipeline (the paper's §II-C):
      (reconstruction by dilation), because the opening itself cuts the corners of a tilted bar;
      the largest is the tip electrode;
   7. orientation of the ellipse with the same second moments; theta = atan2(-dy, dx) of its major
-     axis (x right, y down, counter-clockwise positive on screen), folded into (-90, 90];
+     axis (x right, y down, counter-clockwise positive on screen), folded into (-90, 90]. By default
+     the moments weight each pixel of the kept electrode and its 1-pixel rim by its estimated
+     coverage, clip((gray - lo) / (hi - lo), 0, 1) with `edge_ramp = (lo, hi)` the gray levels of the
+     scene around the electrode and of fully covered metal. The binary mask of a ~45 x 23 px electrode
+     has a staircase rim that tilts its moments by up to ~1.5 deg near the image axes; the coverage
+     weights recover the antialiased edge (on simulated frames: 99 % of frames within 1 deg instead of
+     96 %, median error 0.26 instead of 0.35 deg). `edge_ramp=None` gives the paper's moments of the
+     binary region (MATLAB regionprops);
   8. angle relative to the tissue: wrap(theta - tissue_angle_deg) into (-90, 90].
 
 Structuring-element sizes are derived from `mm_per_px` outside the jitted core, so sequences whose
@@ -37,6 +44,9 @@ ELECTRODE_WIDTH_MM = 2.0
 ELECTRODE_LENGTH_MM = 4.0
 CLOSING_MM = 0.3
 PROBE_FRACTION = 0.9
+# Gray levels: the scene around the electrode, fully covered metal (cforce.data.sim's brightness budget:
+# backdrop and phantom <~150 with the phantom's centre near 124, metal >~180).
+EDGE_RAMP = (120.0, 200.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +58,7 @@ class TipAngle:
     axis_deg: float32 orientation theta of the electrode's major axis in the image, (-90, 90].
     valid: bool, False when no electrode survived the probe.
     area_px: int32 pixel area of the kept electrode.
-    centroid_xy: (2,) float32 electrode centroid (x, y) in pixels.
+    centroid_xy: (2,) float32 electrode centroid (x, y) in pixels (of the moments' weights).
   """
   angle_deg: jax.Array
   axis_deg: jax.Array
@@ -73,11 +83,11 @@ def gray(frame: jax.Array) -> jax.Array:
 
 
 def orientation_deg(mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-  """Second-moment orientation of a bool (H, W) region.
+  """Second-moment orientation of a bool (H, W) region, or of float (H, W) pixel weights.
 
   Returns:
-    (theta degrees in (-90, 90] of the major axis, atan2(-dy, dx) convention; area int32;
-     centroid (x, y) float32). theta is 0 for an empty region.
+    (theta degrees in (-90, 90] of the major axis, atan2(-dy, dx) convention; area (sum of weights)
+     int32, rounded; centroid (x, y) float32). theta is 0 for an empty region.
   """
   m = jnp.asarray(mask, jnp.float32)
   h, w = m.shape
@@ -94,7 +104,7 @@ def orientation_deg(mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
   # Major axis direction (cos a, sin a) in (x, y-down) pixels; theta = atan2(-dy, dx) = -a.
   a = 0.5 * jnp.arctan2(2.0 * mu11, mu20 - mu02)
   theta = fold_deg(-jnp.degrees(a))
-  return theta, area.astype(jnp.int32), jnp.stack([cx, cy])
+  return theta, jnp.round(area).astype(jnp.int32), jnp.stack([cx, cy])
 
 
 def sizes_px(mm_per_px: float, *, electrode_width_mm: float = ELECTRODE_WIDTH_MM, closing_mm: float = CLOSING_MM,
@@ -117,11 +127,18 @@ def electrode_mask(frame: jax.Array, *, closing_px: int, probe_px: int, threshol
   return morphology.largest_marked_component(probed, closed)
 
 
-@functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold'))
-def _measure(frame, tissue_angle_deg, *, closing_px, probe_px, threshold):
+@functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold', 'edge_ramp'))
+def _measure(frame, tissue_angle_deg, *, closing_px, probe_px, threshold, edge_ramp):
   mask = electrode_mask(frame, closing_px=closing_px, probe_px=probe_px, threshold=threshold)
-  theta, area, centroid = orientation_deg(mask)
-  valid = area > 0
+  valid = jnp.any(mask)
+  if edge_ramp is None:
+    weights = mask
+  else:
+    lo, hi = edge_ramp
+    coverage = jnp.clip((gray(frame) - lo) / (hi - lo), 0.0, 1.0)
+    weights = jnp.where(morphology.dilate(mask, (3, 3)), coverage, 0.0)
+  theta, _, centroid = orientation_deg(weights)
+  area = jnp.sum(mask, dtype=jnp.int32)
   angle = jnp.where(valid, fold_deg(theta - tissue_angle_deg), 0.0).astype(jnp.float32)
   return TipAngle(angle_deg=angle, axis_deg=theta.astype(jnp.float32), valid=valid, area_px=area,
                   centroid_xy=centroid)
@@ -129,7 +146,8 @@ def _measure(frame, tissue_angle_deg, *, closing_px, probe_px, threshold):
 
 def tip_angle(frame: jax.Array, tissue_angle_deg: float | jax.Array, mm_per_px: float, *,
               threshold: float = THRESHOLD, electrode_width_mm: float = ELECTRODE_WIDTH_MM,
-              closing_mm: float = CLOSING_MM, probe_fraction: float = PROBE_FRACTION) -> TipAngle:
+              closing_mm: float = CLOSING_MM, probe_fraction: float = PROBE_FRACTION,
+              edge_ramp: tuple[float, float] | None = EDGE_RAMP) -> TipAngle:
   """Tip angle of one frame.
 
   Args:
@@ -141,27 +159,42 @@ def tip_angle(frame: jax.Array, tissue_angle_deg: float | jax.Array, mm_per_px: 
     closing_mm: side of the closing square.
     probe_fraction: probe side as a fraction of electrode_width / sqrt(2) (margin for the
       antialiased rim the threshold trims).
+    edge_ramp: (lo, hi) gray levels of the coverage weights in the moments (module docstring, step
+      7); None for the binary region's moments.
   Returns:
-    TipAngle (scalars).
+    TipAngle (scalars); area_px counts the binary electrode mask, centroid_xy is the moments' centroid.
   """
   closing_px, probe_px = sizes_px(mm_per_px, electrode_width_mm=electrode_width_mm, closing_mm=closing_mm,
                                   probe_fraction=probe_fraction)
   return _measure(frame, jnp.float32(tissue_angle_deg), closing_px=closing_px, probe_px=probe_px,
-                  threshold=float(threshold))
+                  threshold=float(threshold), edge_ramp=_ramp(edge_ramp))
+
+
+def _ramp(edge_ramp):
+  if edge_ramp is None:
+    return None
+  lo, hi = (float(v) for v in edge_ramp)
+  if not hi > lo:
+    raise ValueError(f'edge_ramp needs lo < hi, got {edge_ramp}')
+  return (lo, hi)
 
 
 def tip_angles(frames: jax.Array, tissue_angle_deg: float | jax.Array, mm_per_px: float, **kwargs) -> TipAngle:
-  """`tip_angle` over (T, H, W, 3) frames with `lax.map` (one frame's buffers live at a time).
+  """`tip_angle` over (T, H, W, 3) frames with `lax.map` (one frame's buffers live at a time); keyword
+  arguments as `tip_angle`.
 
   Returns TipAngle with leading axis T.
   """
-  closing_px, probe_px = sizes_px(mm_per_px, **{k: v for k, v in kwargs.items() if k != 'threshold'})
-  threshold = float(kwargs.get('threshold', THRESHOLD))
+  threshold = float(kwargs.pop('threshold', THRESHOLD))
+  edge_ramp = _ramp(kwargs.pop('edge_ramp', EDGE_RAMP))
+  closing_px, probe_px = sizes_px(mm_per_px, **kwargs)
   phi = jnp.float32(tissue_angle_deg)
-  return _map(jnp.asarray(frames), phi, closing_px=closing_px, probe_px=probe_px, threshold=threshold)
+  return _map(jnp.asarray(frames), phi, closing_px=closing_px, probe_px=probe_px, threshold=threshold,
+              edge_ramp=edge_ramp)
 
 
-@functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold'))
-def _map(frames, phi, *, closing_px, probe_px, threshold):
+@functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold', 'edge_ramp'))
+def _map(frames, phi, *, closing_px, probe_px, threshold, edge_ramp):
   return jax.lax.map(
-      lambda f: _measure(f, phi, closing_px=closing_px, probe_px=probe_px, threshold=threshold), frames)
+      lambda f: _measure(f, phi, closing_px=closing_px, probe_px=probe_px, threshold=threshold,
+                         edge_ramp=edge_ramp), frames)
