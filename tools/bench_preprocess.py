@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import os
 import statistics
+import tempfile
 import time
 from typing import Callable
 
@@ -168,29 +169,30 @@ def bench_vibe(args) -> list[Row]:
   except ImportError:
     pybgs = None
   cwd = os.getcwd()
+  tmp = tempfile.TemporaryDirectory(prefix='bgs_')
   if pybgs is not None:
     # bgslibrary reads and writes ./config/<Algorithm>.xml; keep it out of the checkout.
-    import tempfile
-    tmp = tempfile.mkdtemp(prefix='bgs_')
-    os.makedirs(os.path.join(tmp, 'config'))
-    os.chdir(tmp)
+    os.makedirs(os.path.join(tmp.name, 'config'))
+    os.chdir(tmp.name)
     algo = pybgs.ViBe()
   # Interleave ours and theirs frame by frame so load from other processes hits both alike.
   t_ours, t_theirs, theirs_masks = [], [], []
-  for r in range(args.repeats):
-    for t in range(len(frames)):
-      f = device_frames[t]
-      start = time.perf_counter()
-      state, mask = step(state, f, keys[t])
-      mask.block_until_ready()
-      t_ours.append(time.perf_counter() - start)
-      if pybgs is not None:
+  try:
+    for r in range(args.repeats):
+      for t in range(len(frames)):
         start = time.perf_counter()
-        out = algo.apply(frames[t])
-        t_theirs.append(time.perf_counter() - start)
-        if r == 0:
-          theirs_masks.append(out > 0)
-  os.chdir(cwd)
+        state, mask = step(state, device_frames[t], keys[t])
+        mask.block_until_ready()
+        t_ours.append(time.perf_counter() - start)
+        if pybgs is not None:
+          start = time.perf_counter()
+          out = algo.apply(frames[t])
+          t_theirs.append(time.perf_counter() - start)
+          if r == 0:
+            theirs_masks.append(out > 0)
+  finally:
+    os.chdir(cwd)
+    tmp.cleanup()
   iou_plate = _iou_after_warm_up(np.asarray(vibe.run(jax.random.key(0), frames, seq.background)), seq)
   iou_first = _iou_after_warm_up(np.asarray(vibe.run(jax.random.key(0), frames)), seq)
   run = jax.jit(lambda k, f, b: vibe.run(k, f, b))
@@ -215,7 +217,8 @@ def bench_vibe(args) -> list[Row]:
 
 
 def _tip_angle_opencv(frame: np.ndarray, mm_per_px: float) -> float:
-  """Reference pipeline: OpenCV threshold/morphology/moments, scikit-image border clearing."""
+  """Reference pipeline: OpenCV threshold/morphology/moments, scikit-image border clearing; the
+  moments of the binary region (cforce's `edge_ramp=None`)."""
   from skimage.segmentation import clear_border
   from cforce.preprocess import tip_angle
   closing_px, probe_px = tip_angle.sizes_px(mm_per_px)
@@ -257,8 +260,8 @@ def bench_tip_angle(args) -> list[Row]:
 
   return [
       Row('tip_angle', 'cforce (JAX)', statistics.median(t_ours),
-          f'{score(ours)}; first call incl. compile {compile_s:.1f} s'),
-      Row('tip_angle', 'OpenCV + skimage', statistics.median(t_theirs), score(theirs)),
+          f'{score(ours)} (coverage moments); first call incl. compile {compile_s:.1f} s'),
+      Row('tip_angle', 'OpenCV + skimage', statistics.median(t_theirs), f'{score(theirs)} (binary moments)'),
   ]
 
 
