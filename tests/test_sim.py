@@ -57,7 +57,10 @@ def test_deterministic_and_seed_sensitive(small, tmp_path):
   sim.simulate_dataset(again, 2, seed=0, preset="small", progress=False)
   assert _files(small) == _files(again)
   other = tmp_path / "c"
+  sim.simulate_dataset(other, 2, seed=1, preset="small", progress=False)
+  # A smaller run into the same folder leaves only its own sequences.
   sim.simulate_dataset(other, 1, seed=1, preset="small", progress=False)
+  assert [p.name for p in recording.list_recordings(other)] == ["seq_0000"]
   a, c = _files(small), _files(other)
   assert a["seq_0000/force.csv"] != c["seq_0000/force.csv"]
   assert a["seq_0000/frames/000000.png"] != c["seq_0000/frames/000000.png"]

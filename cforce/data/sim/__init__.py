@@ -18,6 +18,7 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import tempfile
 
 import numpy as np
@@ -158,6 +159,7 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
       "stage_speed_mm_s": float(seq.stage_speed_mm_s),
       "stage_held_mm": float(traj.held_stage_mm),
       "contact_detect_time_s": None if math.isnan(traj.detect_time_s) else float(traj.detect_time_s),
+      "stage_stop_time_s": float(traj.stop_time_s),
       "friction_static": float(seq.mu_s),
       "friction_kinetic": float(seq.mu_k),
       "force_frame": ("force of the tip on the phantom in the phantom frame: Z = surface normal out of "
@@ -207,7 +209,8 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
   """Simulates a dataset of recordings into `out` and writes `out/stats.json`.
 
   Args:
-    out: destination folder (created); sequences go to out/seq_0000, out/seq_0001, ...
+    out: destination folder (created); sequences go to out/seq_0000, out/seq_0001, ...; recording
+      folders named seq_* from an earlier run that this run does not write are removed.
     num_sequences: number of sequences, or None for the preset's default.
     seed: dataset seed.
     preset: 'paper' (≈3848 frames over sequences of 20–250 frames) or 'small' (20–40 frames each).
@@ -234,13 +237,18 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
     import tqdm
     iterator = tqdm.tqdm(iterator, desc=f"simulating ({preset})", unit="seq")
   forces = []
+  names = [f"seq_{k:04d}" for k in range(n)]
   for k in iterator:
     sim = simulate_sequence(np.random.default_rng(children[k]), int(lengths[k]))
-    recording.write_recording(out / f"seq_{k:04d}", **sim.as_kwargs())
+    recording.write_recording(out / names[k], **sim.as_kwargs())
     # Recording.force without re-reading the frames: the log as written (7 decimals), interpolated.
     log = np.round(np.asarray(sim.force_log, np.float64), 7)
     forces.append(np.stack([np.interp(sim.frame_times, sim.force_log_times, log[:, j])
                             for j in range(2)], axis=-1).astype(np.float32))
+  # Sequences left over from an earlier, larger run into the same folder would join this dataset.
+  for stale in sorted(out.glob("seq_*")):
+    if stale.is_dir() and stale.name not in names and (stale / recording.META).exists():
+      shutil.rmtree(stale)
   allf = np.concatenate(forces)
   stats = {**force_stats(allf), "num_frames": int(allf.shape[0]), "num_sequences": n,
            "preset": preset, "seed": int(seed), "table_i": TABLE_I}

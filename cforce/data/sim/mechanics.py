@@ -150,6 +150,7 @@ class Trajectory:
     surface_origin: (2,) world point on the surface line at stage = 0.
     held_stage_mm: stage rise once held.
     detect_time_s: time the threshold was crossed (nan if never).
+    stop_time_s: time the stage stopped (the end of the trajectory if it never did).
   """
   t: np.ndarray
   q: np.ndarray
@@ -164,6 +165,7 @@ class Trajectory:
   surface_origin: np.ndarray
   held_stage_mm: float
   detect_time_s: float
+  stop_time_s: float
 
 
 def knob_command(seq: Sequence, t: float) -> float:
@@ -257,13 +259,10 @@ def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: 
     raise ValueError(f"noise must be ({n_log}, 2), got {noise.shape}")
   n_steps = (n_log - 1) * steps_per_log + 1
 
-  k1, k2, k3 = m.k
-  r, kT, ks, beta, R = m.r, m.kT, m.ks, m.beta, m.R
-  c = m.c
+  r, kT, R = m.r, m.kT, m.R
   tx, ty, nx, ny = m.tx, m.ty, m.nx, m.ny
 
-  # Free settling at the rest knob position (no contact): closed form of the statics would ignore the
-  # tendon's geometric coupling, so relax the same dynamics instead.
+  # Relax the free catheter at the rest knob position (no contact) with the same dynamics.
   q = [0.0, 0.0, 0.0, 0.0]
   x_t = seq.knob_offset_mm
   for _ in range(int(settle_s / dt)):
@@ -293,8 +292,6 @@ def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: 
   slipping = False
   lag = max(seq.actuator_lag_s, dt)
   fx = fz = 0.0
-  in_contact = False
-  tension = kT * max(0.0, x_t - r * (q[0] + q[1] + q[2]))
   for i in range(n_steps):
     t = i * dt
     if i > 0:
@@ -309,16 +306,14 @@ def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: 
         stage += seq.stage_speed_mm_s * dt
       q, anchor, slipping, fx, fz = _contact_step(
           m, q, x_t, insertion(seq, t), ox, oy + stage, anchor, slipping, seq, dt)
-    in_contact = anchor is not None
-    tension = kT * max(0.0, x_t - r * (q[0] + q[1] + q[2]))
     t_arr[i] = t
     q_arr[i] = q
     stage_arr[i] = stage
     f_arr[i] = (fx, fz)
-    contact_arr[i] = in_contact
+    contact_arr[i] = anchor is not None
     knob_arr[i] = knob
     tendon_arr[i] = x_t
-    tension_arr[i] = tension
+    tension_arr[i] = kT * max(0.0, x_t - r * (q[0] + q[1] + q[2]))
     if i % steps_per_log == 0:
       k = i // steps_per_log
       mx, mz = fx + noise[k, 0] + seq.bias_n[0], fz + noise[k, 1] + seq.bias_n[1]
@@ -330,7 +325,7 @@ def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: 
                     knob_mm=knob_arr, tendon_mm=tendon_arr, tension_n=tension_arr,
                     log_t=t_arr[::steps_per_log].copy(), log_force=log_force,
                     surface_origin=np.array([ox, oy]), held_stage_mm=float(stage),
-                    detect_time_s=detect_time)
+                    detect_time_s=detect_time, stop_time_s=min(stop_time, t_arr[-1]))
 
 
 def _solve4(a, b):
