@@ -68,7 +68,7 @@ def test_deterministic_and_seed_sensitive(small, tmp_path):
 
 def test_small_statistics_plausible(recs):
   f = np.concatenate([r.force for r in recs])
-  assert -0.3 < f[:, 1].min() < -0.02  # pressing
+  assert -0.4 < f[:, 1].min() < -0.02  # pressing
   assert f[:, 1].max() < 0.02  # the tip never pulls on the phantom beyond noise
   assert np.all(np.abs(f[:, 0]) < 0.3)
   assert -0.2 < f[:, 1].mean() < 0.0

@@ -302,10 +302,10 @@ def simulate_mechanics(cath: Catheter, seq: Sequence, noise: np.ndarray, *, dt: 
       # Backlash between knob and wire (play operator of width w).
       w = seq.backlash_mm
       x_t = min(max(x_t, knob - w), knob)
-      if stage_enabled and t < stop_time:
-        stage += seq.stage_speed_mm_s * dt
+      stage_rate = seq.stage_speed_mm_s if stage_enabled and t < stop_time else 0.0
+      stage += stage_rate * dt
       q, anchor, slipping, fx, fz = _contact_step(
-          m, q, x_t, insertion(seq, t), ox, oy + stage, anchor, slipping, seq, dt)
+          m, q, x_t, insertion(seq, t), ox, oy + stage, stage_rate, anchor, slipping, seq, dt)
     t_arr[i] = t
     q_arr[i] = q
     stage_arr[i] = stage
@@ -382,8 +382,8 @@ def _material_u(m: _Model, cx: float, cy: float, p3: float, ox: float, oy: float
   return (cx - ox) * m.tx + (cy - oy) * m.ty + m.R * p3
 
 
-def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequence, dt):
-  """One linearly implicit Euler step with contact.
+def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, stage_rate, anchor, slipping, seq: Sequence, dt):
+  """One linearly implicit Euler step with contact; the phantom rises at stage_rate (mm/s).
 
   Returns:
     (q, anchor, slipping, Fx, Fz): the new state and the force of the tip on the phantom in the
@@ -407,10 +407,12 @@ def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequ
     if abs(ft) > limit:
       ft = math.copysign(limit, ft)
     kn = 1.5 * seq.k_n * sq
-    # Hunt–Crossley dissipation λ·k_n δ^1.5·δ̇ enters the implicit damping matrix (δ̇ = g·q̇).
+    # Hunt–Crossley dissipation λ·k_n δ^1.5·δ̇ with δ̇ = g·q̇ + (stage rate)·n_y: the q̇ part enters
+    # the implicit damping matrix, the stage's part the right-hand side.
     hc = seq.hc_damping * normal
+    push = hc * stage_rate * ny
     for i in range(4):
-      qf[i] += -normal * g[i] + ft * hu[i]
+      qf[i] += -(normal + push) * g[i] + ft * hu[i]
       for j in range(4):
         h[i][j] -= kn * g[i] * g[j] + seq.k_t * hu[i] * hu[j]
         damp[i][j] = hc * g[i] * g[j]
@@ -426,7 +428,8 @@ def _contact_step(m: _Model, q, x_t, s_rest, ox, oy, anchor, slipping, seq: Sequ
   if anchor is None:
     anchor = u
   elastic = seq.k_n * delta_new * math.sqrt(delta_new)
-  rate = (delta_new - max(delta, 0.0)) / dt
+  # δ was taken with the stage already moved, so its own rate is added back.
+  rate = (delta_new - max(delta, 0.0)) / dt + (stage_rate * ny if delta > 0.0 else 0.0)
   normal = max(0.0, elastic * (1.0 + seq.hc_damping * rate))
   ft = -seq.k_t * (u - anchor)
   limit = (seq.mu_k if slipping else seq.mu_s) * normal

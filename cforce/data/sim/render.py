@@ -319,10 +319,18 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   h, w = max(1, y1 - y0), max(1, x1 - x0)
   shift = np.array([x0, y0], np.float64)
 
-  def fill(poly_world):
-    cov = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(cov, [_fixed(to_px(poly_world, mm_per_px) - shift)], 255, cv2.LINE_AA, _SUB)
-    return cov
+  def fill(poly_world, supersample: int = 1):
+    # OpenCV's antialiased fill biases a 40-px rectangle's orientation by up to ~1°; the tip
+    # electrode, whose angle is measured, is rasterised at 4× with area averaging instead.
+    k = supersample
+    pts = (to_px(poly_world, mm_per_px) - shift) * k + 0.5 * (k - 1)
+    if k == 1:
+      cov = np.zeros((h, w), np.uint8)
+      cv2.fillPoly(cov, [_fixed(pts)], 255, cv2.LINE_AA, _SUB)
+      return cov
+    big = np.zeros((h * k, w * k), np.uint8)
+    cv2.fillPoly(big, [_fixed(pts)], 255, cv2.LINE_8, _SUB)
+    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
 
   # Tube: a thick antialiased polyline ending inside the tip electrode (its cap is hidden there).
   tube_pts = curve[s_from_tip >= 2.6]
@@ -340,7 +348,7 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
     corner.append(arc if sign > 0 else arc[::-1])
   base = tip - TIP_ELECTRODE_MM * tip_dir
   electrode_poly = np.array([base + nrm] + corner[0][::-1] + corner[1][::-1] + [base - nrm])
-  electrode = fill(electrode_poly)
+  electrode = fill(electrode_poly, supersample=4)
   rings = np.zeros((h, w), np.uint8)
   for r0, r1 in RINGS_FROM_TIP_MM:
     sub = _arc_slice(curve, s_from_tip, r0, r1)[::-1]
