@@ -11,7 +11,8 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            then `cforce.prepare.prepare(raw_dir, dir, ...)`)
   data.sim_preset, data.sim_num_sequences (0 = the preset's), data.sim_seed
   data.image_size [px], data.flow_stack (L flow fields stacked per input), data.flow_scale (TV-L1
-                           resolution factor at prepare time; 1.0 = full frames as the paper)
+                           resolution factor at prepare time; 1.0 = full frames as the paper),
+                           data.tvl1 (cforce.preprocess.tvl1.tvl1_flow keyword overrides; {} = paper)
   data.split 'paper' | 'kfold', data.paper_test_each (4 longest + 4 shortest), data.num_folds,
   data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches
   data.features_dir        cached frozen-backbone features; '' = <data.dir>/features
@@ -27,6 +28,8 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
 from __future__ import annotations
 
 import ml_collections
+
+from cforce.models import estimator
 
 # Table III: (loss, learning rate). "MAE+MSLE" is alpha 10, beta 2.75 (§III-G); "MAE" is alpha 0.
 TABLE_III = {
@@ -45,7 +48,6 @@ TABLE_III = {
 
 def base(name: str) -> ml_collections.ConfigDict:
   """The paper's configuration of Table-III network `name`."""
-  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
   loss, lr = TABLE_III[name]
   c = ml_collections.ConfigDict()
   c.seed = 0
@@ -59,6 +61,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.image_size = 224
   c.data.flow_stack = 10
   c.data.flow_scale = 1.0
+  c.data.tvl1 = ml_collections.ConfigDict()  # TV-L1 overrides at prepare time ({} = Table II)
   c.data.split = 'paper'
   c.data.paper_test_each = 4
   c.data.num_folds = 5

@@ -30,17 +30,28 @@ import sys
 import time
 from typing import Any, Callable, Mapping, Sequence
 
+from absl import flags
 import jax
 import jax.numpy as jnp
 import ml_collections
+from ml_collections import config_flags
 import numpy as np
 import optax
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
 
 from cforce import checkpoint as ckpt_lib
 from cforce import losses
 from cforce import metrics as metrics_lib
+from cforce import prepare as prepare_lib
+from cforce.data import dataset
+from cforce.data import features as features_lib
 from cforce.data import pipeline
+from cforce.data import recording
+from cforce.data import sim
 from cforce.errors import CforceError, ConfigError, cli_main
+from cforce.models import estimator
+from cforce.models import resnet
 
 Batch = dict[str, np.ndarray]
 State = dict[str, Any]
@@ -60,7 +71,6 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   Empty data.raw_dir / data.dir / data.features_dir get their defaults (see cforce.configs).
   Raises ConfigError naming the first bad field.
   """
-  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
   c = ml_collections.ConfigDict(config.to_dict())
   d = c.data
   tag = f'{d.sim_preset}-seed{d.sim_seed}' + (f'-n{d.sim_num_sequences}' if d.sim_num_sequences else '')
@@ -98,22 +108,18 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
   none) with the `sim_preset`, `sim_seed` and `sim_num_sequences` of the config, then prepare them at
   `image_size` with `flow_stack`, TV-L1 at `flow_scale` of the frame resolution.
   """
-  from cforce.data import dataset  # pylint: disable=g-import-not-at-top
   out = pathlib.Path(data_cfg.dir)
   if dataset.is_complete(out):
     return out
-  from cforce.data import recording  # pylint: disable=g-import-not-at-top
   raw = pathlib.Path(data_cfg.raw_dir)
   if not (raw.is_dir() and recording.list_recordings(raw)):
-    from cforce.data import sim  # pylint: disable=g-import-not-at-top
     print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
           f'(seed {data_cfg.sim_seed}) there', file=sys.stderr, flush=True)
     sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset)
-  from cforce import prepare  # pylint: disable=g-import-not-at-top
   print(f'cforce: preparing {raw} into {out} (image size {data_cfg.image_size})', file=sys.stderr,
         flush=True)
-  prepare.prepare(raw, out, image_size=data_cfg.image_size, flow_stack=data_cfg.flow_stack,
-                  flow_scale=data_cfg.flow_scale)
+  prepare_lib.prepare(raw, out, image_size=data_cfg.image_size, flow_stack=data_cfg.flow_stack,
+                  flow_scale=data_cfg.flow_scale, tvl1_params=dict(data_cfg.get('tvl1', {})))
   return out
 
 
@@ -137,15 +143,13 @@ class Data:
 
 def load_data(config: ml_collections.ConfigDict) -> Data:
   """Reads (building if needed) the dataset, splits it and, for a frozen backbone, its features."""
-  from cforce.data import dataset  # pylint: disable=g-import-not-at-top
   data_dir = ensure_dataset(config.data)
   examples = dataset.read_all(data_dir)
   info = dataset.dataset_info(data_dir)
   split = pipeline.make_split(examples, config.data, config.seed)
   mods = tuple(config.model.modalities)
   if config.model.backbone.frozen:
-    from cforce.data import features  # pylint: disable=g-import-not-at-top
-    feats = features.load_or_compute(examples, info=info, model_cfg=config.model,
+    feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
                                      cache_dir=config.data.features_dir, seed=config.seed)
     items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods})
@@ -176,13 +180,11 @@ def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None 
 
 
 def build_model(config):
-  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
   return estimator.build(config.model)
 
 
 def model_inputs(batch: Mapping[str, jnp.ndarray], model_cfg) -> dict[str, jnp.ndarray]:
   """The estimator's `inputs` from a batch: features as they are, uint8 images normalised."""
-  from cforce.models import resnet  # pylint: disable=g-import-not-at-top
   out = {'angle': batch['angle']}
   for m in model_cfg.modalities:
     x = batch[m]
@@ -226,15 +228,13 @@ def load_backbone_weights(config, params: dict, model_state: dict) -> tuple[dict
   """Fine-tuning: each stream's pretrained backbone variables put under `{modality}_backbone` of the
   estimator's params and batch_stats (left randomly initialised, with a loud warning, without weights).
   """
-  from cforce.data import features  # pylint: disable=g-import-not-at-top
-  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
   params, model_state = dict(params), dict(model_state)
   for m in config.model.modalities:
     module = estimator.backbone(config.model, m)
-    if not features.weights_path(config.model, m):
-      features.warn_random_init(m, config.seed)
+    if not features_lib.weights_path(config.model, m):
+      features_lib.warn_random_init(m, config.seed)
       continue  # the estimator's own random initialisation stays
-    variables, _ = features.backbone_variables(config.model, m, module, module.in_channels, 0, config.seed)
+    variables, _ = features_lib.backbone_variables(config.model, m, module, module.in_channels, 0, config.seed)
     name = f'{m}_backbone'
     ckpt_lib.check_same_tree(variables['params'], params[name], f'model.backbone weights for {m}')
     params[name] = jax.tree_util.tree_map(jnp.asarray, variables['params'])
@@ -333,8 +333,6 @@ def _log(workdir: pathlib.Path, writer, record: dict) -> None:
 def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
           data: Data | None = None) -> tuple[State, Data]:
   """Trains (or resumes) one run; returns the final state and the data it used."""
-  from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
-  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   ckpt_lib.save_config(workdir, config)
@@ -449,7 +447,6 @@ def enable_compilation_cache() -> None:
 
 def parse_config_flags(argv: Sequence[str], flag_values, config_holder) -> ml_collections.ConfigDict:
   """Parses absl flags with a `config_flags` config flag; every failure is one ConfigError line."""
-  from absl import flags  # pylint: disable=g-import-not-at-top
   try:
     flag_values(list(argv))
   except flags.Error as e:
@@ -472,8 +469,6 @@ def parse_config_flags(argv: Sequence[str], flag_values, config_holder) -> ml_co
 
 
 def _define_flags(argv: Sequence[str]):
-  from absl import flags  # pylint: disable=g-import-not-at-top
-  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
   fv = flags.FlagValues()
   # sys_argv: the `--config.*` override flags are defined from the argv being parsed, not sys.argv.
   holder = config_flags.DEFINE_config_file('config', None, 'experiment config file (experiments/*.py)',

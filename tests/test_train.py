@@ -144,3 +144,17 @@ def test_paper_configs_read_like_table_iii():
   mfn = __import__('lstm_mfn').get_config()
   assert mfn.model.shape_layers == (512, 256, 64) and mfn.model.flow_layers == (256, 64)
   assert mfn.model.mfn.d_attention == 128 and mfn.model.mfn.d_mem == 32
+
+
+def test_cross_validation_folds(data_dir, tmp_path):
+  c = _config(data_dir, epochs=1)
+  c.data.num_folds = 2
+  summary = train.train_folds(c, tmp_path / 'cv')
+  assert [r['fold'] for r in summary['folds']] == [0, 1]
+  maes = np.array([r['mae'] for r in summary['folds']])
+  assert summary['mae']['mean'] == pytest.approx(maes.mean())
+  assert summary['mae']['std'] == pytest.approx(maes.std(ddof=1))
+  assert json.loads((tmp_path / 'cv' / 'cv.json').read_text()) == summary
+  tested = [json.loads((tmp_path / 'cv' / f'fold{k}' / 'eval' / 'metrics.json').read_text())['sequences']
+            for k in range(2)]
+  assert sorted(s for t in tested for s in t) == [f'seq{i:03d}' for i in range(12)]

@@ -25,8 +25,13 @@ from typing import Any, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from cforce.errors import ConfigError
+from cforce.models import convert
+from cforce.models import estimator
+from cforce.models import resnet
+from cforce.preprocess import flow_encoding
 
 CHUNK = 32  # frames per backbone call: one compiled shape, bounded memory
 
@@ -65,7 +70,6 @@ def backbone_variables(model_cfg, modality: str, module, in_channels: int, image
   """
   path = weights_path(model_cfg, modality)
   if path:
-    from cforce.models import convert  # pylint: disable=g-import-not-at-top
     bb = model_cfg.backbone
     variables = convert.load_converted(path, depth=int(bb.depth), variant=bb.variant,
                                        width=int(bb.width))
@@ -116,11 +120,9 @@ def extract(module, variables, frames: np.ndarray, normalization: str,
   Returns:
     (T, F) float32 features.
   """
-  from cforce.models import resnet  # pylint: disable=g-import-not-at-top
   if apply_fn is None:
     apply_fn = jax.jit(lambda v, x: module.apply(v, resnet.normalize(x, normalization), train=False))
   if normalization.startswith('flow') and frames.shape[-1] == 2 and flow_stack > 1:
-    from cforce.preprocess import flow_encoding  # pylint: disable=g-import-not-at-top
     frames = np.asarray(flow_encoding.stack(frames, flow_stack))
   t = len(frames)
   out = []
@@ -149,7 +151,6 @@ def load_or_compute(examples: Sequence[Mapping[str, Any]], *, info: Mapping[str,
   Returns:
     {modality: [(T_i, F) float32 per example]}.
   """
-  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
   cache_dir = pathlib.Path(cache_dir)
   dataset_id = dataset_identity(examples, info)
   image_size = int(examples[0]['shape'].shape[1])
@@ -171,11 +172,9 @@ def load_or_compute(examples: Sequence[Mapping[str, Any]], *, info: Mapping[str,
     variables, _ = backbone_variables(model_cfg, modality, module, in_channels, image_size, seed)
     norm = (model_cfg.backbone.normalization_shape if modality == 'shape'
             else model_cfg.backbone.normalization_flow)
-    from cforce.models import resnet  # pylint: disable=g-import-not-at-top
     apply_fn = jax.jit(lambda v, x, m=module, k=norm: m.apply(v, resnet.normalize(x, k), train=False))
     seqs = examples
     if progress:
-      from tqdm import tqdm  # pylint: disable=g-import-not-at-top
       seqs = tqdm(examples, desc=f'{modality} features', unit='seq', file=sys.stderr)
     feats = [extract(module, variables, np.asarray(e[modality]), norm, flow_stack, apply_fn=apply_fn)
              for e in seqs]
