@@ -7,8 +7,14 @@ Each sequence is deterministic given its numpy Generator; `simulate_dataset` der
 sequence from the seed (`SeedSequence(seed).spawn`), so equal seeds write byte-identical files.
 
 The background plate of a sequence is the empty scene (no catheter) with the stage at its held
-position, i.e. where the phantom sits for every frame after contact detection; the phantom's rise
-is short (a gap of 0.1–1 mm closed at 1–3 mm/s) and happens at the start of the sequence.
+position, i.e. where the phantom sits in every frame after `meta['stage_stop_time_s']` (at most
+0.55 s after `meta['contact_detect_time_s']`); the phantom's rise is short (a gap of 0.1–1 mm
+closed at 3.5–4.5 mm/s, plus the overshoot) and happens at the start of the sequence.
+
+Ground truth (truth.npz), per frame: `mask` (catheter pixels: tube and electrodes, not the sheath),
+`electrode_mask` (tip electrode), `tip_axis_deg` (orientation of the tip link in the image,
+(−90, 90], CCW on screen), `tip_angle_deg` (tip axis relative to the tissue line, folded into
+(−90, 90]), `tip_xy_px` (distal end of the tip, x right, y down) and `contact`.
 """
 
 from __future__ import annotations

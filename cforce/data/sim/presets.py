@@ -1,4 +1,11 @@
-"""Dataset presets and the distribution every sequence's random draws come from."""
+"""Dataset presets and the distribution every sequence's random draws come from.
+
+The ranges follow the paper's protocol (§III-B): knob stroke U(0, 12.5) mm at one of six
+frequencies, tissue angle U(−37°, −10°), a stage that rises until the net force exceeds 0.03 N.
+The ones the paper does not give (friction, tissue stiffness and dissipation, stage speed and
+controller latency, knob pre-pull) were calibrated so the `paper` preset's force statistics match
+Table I within a factor of 1.5 (seed 0; other seeds scatter around it, mostly in the X extremes).
+"""
 
 from __future__ import annotations
 
