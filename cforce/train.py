@@ -504,8 +504,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
   t0 = time.time()
   res = train_and_evaluate(config, fv.workdir)
-  print(f'trained {res["epochs"]} epochs ({res["step"]} steps) in {time.time() - t0:.0f} s; '
-        f'best val MAE {res["best_val_mae"]:.4f} N')
+  print(f'{config.model.name}: {res["epochs"]} epochs ({res["step"]} steps), best val MAE '
+        f'{res["best_val_mae"]:.4f} N; {time.time() - t0:.0f} s in all (data, features, training, '
+        'evaluation)')
   _print_summary(res)
   return 0
 

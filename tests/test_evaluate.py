@@ -21,8 +21,7 @@ import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
-  jax.config.update('jax_compilation_cache_dir', str(tmp_path_factory.mktemp('jaxcache')))
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
+  tinydata.use_compilation_cache()
   data_dir = tinydata.write_tiny_dataset(tmp_path_factory.mktemp('tiny') / 'prepared')
   root = tmp_path_factory.mktemp('runs')
   out = {}

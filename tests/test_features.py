@@ -25,7 +25,7 @@ def _direct(module, variables, x, kind):
 
 
 def test_features_equal_direct_forward_and_are_cached(tmp_path):
-  examples = tinydata.tiny_examples(num=3)
+  examples = tinydata.tiny_examples(num=2)
   model_cfg = tiny.get_config('lstm_mfn').model
   feats = features.load_or_compute(examples, info=INFO, model_cfg=model_cfg, flow_stack=2,
                                    cache_dir=tmp_path, seed=0, progress=False)

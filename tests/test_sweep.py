@@ -17,8 +17,7 @@ import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 
 def test_vmapped_equals_sequential(tmp_path):
-  jax.config.update('jax_compilation_cache_dir', str(tmp_path / 'jaxcache'))
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
+  tinydata.use_compilation_cache()
   c = tiny.get_config('lstm_shape')
   c.data.dir = str(tinydata.write_tiny_dataset(tmp_path / 'prepared'))
   c.data.pad_multiple = 40

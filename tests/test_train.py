@@ -26,9 +26,7 @@ import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 @pytest.fixture(scope='module')
 def data_dir(tmp_path_factory):
-  cache = tmp_path_factory.mktemp('jaxcache')
-  jax.config.update('jax_compilation_cache_dir', str(cache))
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
+  tinydata.use_compilation_cache()
   return tinydata.write_tiny_dataset(tmp_path_factory.mktemp('tiny') / 'prepared')
 
 
@@ -158,3 +156,33 @@ def test_cross_validation_folds(data_dir, tmp_path):
   tested = [json.loads((tmp_path / 'cv' / f'fold{k}' / 'eval' / 'metrics.json').read_text())['sequences']
             for k in range(2)]
   assert sorted(s for t in tested for s in t) == [f'seq{i:03d}' for i in range(12)]
+
+
+def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
+  from cforce.models import convert, resnet
+  config = _config(data_dir)
+  config.model.backbone.frozen = False
+  # Converted weights for the shape stream: they must land under shape_backbone.
+  net = resnet.ResNet(depth=18, variant='keras', in_channels=3, width=4)
+  variables = jax.device_get(net.init(jax.random.PRNGKey(7), np.zeros((1, 16, 16, 3), np.float32)))
+  config.model.backbone.weights = str(convert.save_converted(variables, tmp_path / 'w', depth=18,
+                                                             variant='keras'))
+  config = train.resolve_config(config)
+  data = train.load_data(config)
+  assert data.prepare is not None and data.items[0]['shape'].dtype == np.uint8
+  model, tx = train.build_model(config), train.make_optimizer(config)
+  _, it = train.batches_of(data, data.split.train[:2], config)
+  batch = next(it)
+  assert batch['shape'].shape[2:] == (16, 16, 3)
+  state = train.init_state(config, model, tx, batch)
+  for a, b in zip(_leaves(state['params']['shape_backbone']), _leaves(variables['params'])):
+    np.testing.assert_array_equal(a, b)
+  for a, b in zip(_leaves(state['model_state']['batch_stats']['shape_backbone']),
+                  _leaves(variables['batch_stats'])):
+    np.testing.assert_array_equal(a, b)
+  before = _leaves(state['params']['shape_backbone'])
+  step = jax.jit(train.make_train_step(model, tx, config), donate_argnums=0)
+  state, loss = step(state, batch, jnp.float32(0.0), jnp.float32(2.75))
+  assert np.isfinite(float(loss))
+  after = _leaves(state['params']['shape_backbone'])
+  assert any(not np.array_equal(a, b) for a, b in zip(before, after))  # the backbone is trained

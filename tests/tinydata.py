@@ -40,3 +40,14 @@ def write_tiny_dataset(data_dir: pathlib.Path, num: int = 12, size: int = 16, se
   meta = {'image_size': size, 'flow_stack': 2, 'flow_bound': 20.0, 'num_sequences': num}
   dataset.write(data_dir, image_size=size, metadata=meta, examples=lambda: iter(examples), progress=False)
   return data_dir
+
+
+def use_compilation_cache() -> str:
+  """Points JAX's persistent compilation cache at one folder shared by the training test files, so
+  the tiny networks' steps are compiled once per machine rather than once per test file."""
+  import tempfile  # pylint: disable=g-import-not-at-top
+  import jax  # pylint: disable=g-import-not-at-top
+  path = str(pathlib.Path(tempfile.gettempdir()) / 'cforce-test-jax-cache')
+  jax.config.update('jax_compilation_cache_dir', path)
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)
+  return path
