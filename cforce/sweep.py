@@ -6,7 +6,11 @@ config otherwise unchanged. The points share data and architecture, so they trai
 vmapped model: K parameter sets and optimizer states stacked on a leading axis, the same batches, one
 jitted step with (α, β) as vmapped loss arguments. `--sequential` trains them one after the other with
 the plain (un-vmapped) train step instead; `--speedup` does both, checks that they agree and prints the
-measured speed-up.
+measured speed-up, overall and per epoch after compilation (the sequential baseline may find its step
+already compiled in the persistent cache, the K-wide vmapped step rarely).
+
+The vmapped step pays off where one small model leaves the device idle (an accelerator). On a small CPU
+the step is compute-bound: K stacked models cost about K single steps, so expect little or no gain there.
 
 Each point keeps the parameters of its best validation epoch (early stopping per point, exactly as
 `cforce.train` would); its test MAE is measured with those. Writes:
