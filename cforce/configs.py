@@ -16,6 +16,7 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   data.split 'paper' | 'kfold', data.paper_test_each (4 longest + 4 shortest), data.num_folds,
   data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches
   data.features_dir        cached frozen-backbone features; '' = <data.dir>/features
+  data.standardize_features  z-score the cached features with the training split's statistics
   model.*                  see cforce.models.estimator; model.flow_stack follows data.flow_stack;
                            model.backbone.weights / weights_flow: converted ResNet folders
   loss.kind 'mae'|'mse', loss.alpha, loss.beta [N]      (cforce.losses)
@@ -70,6 +71,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.pad_multiple = 32
   c.data.bucket_batches = 4
   c.data.features_dir = ''
+  c.data.standardize_features = True
 
   c.model = estimator.default_model_config(name)
   # The paper fine-tunes ImageNet / UCF101 ResNet101s; on a CPU the frozen backbone (features

@@ -152,6 +152,8 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
                                      cache_dir=config.data.features_dir, seed=config.seed)
+    if config.data.get('standardize_features', False):
+      feats = {m: standardize(feats[m], split.train) for m in mods}
     items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods})
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
@@ -160,6 +162,20 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
     return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack)
 
   return Data(examples, split, examples, prepare, info)
+
+
+def standardize(feats: Sequence[np.ndarray], train: Sequence[int]) -> list[np.ndarray]:
+  """Per-dimension z-scores of cached features, with the mean and std of the training frames.
+
+  A frozen backbone's pooled features can sit on any scale (a randomly initialised ResNet101 gives
+  values ~1e4 with tiny frame-to-frame variation); fixed statistics of the training split bring
+  them to unit scale without looking at validation or test frames. Dimensions constant over the
+  training frames become 0.
+  """
+  x = np.concatenate([feats[i] for i in train]).astype(np.float64)
+  mean, std = x.mean(0), x.std(0)
+  scale = np.where(std > 1e-6 * max(float(np.abs(mean).max()), 1.0), std, np.inf)
+  return [((f - mean) / scale).astype(np.float32) for f in feats]
 
 
 def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None):

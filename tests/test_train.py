@@ -186,3 +186,12 @@ def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
   assert np.isfinite(float(loss))
   after = _leaves(state['params']['shape_backbone'])
   assert any(not np.array_equal(a, b) for a, b in zip(before, after))  # the backbone is trained
+
+
+def test_standardize_uses_training_frames_only():
+  feats = [np.array([[1.0, 5.0], [3.0, 5.0]]), np.array([[5.0, 5.0]]), np.array([[100.0, 7.0]])]
+  out = train.standardize(feats, train=[0, 1])
+  x = np.array([1.0, 3.0, 5.0])
+  np.testing.assert_allclose(out[0][:, 0], (np.array([1.0, 3.0]) - x.mean()) / x.std(), rtol=1e-6)
+  np.testing.assert_allclose(out[2][0, 0], (100.0 - x.mean()) / x.std(), rtol=1e-6)
+  np.testing.assert_array_equal(out[2][:, 1], 0.0)  # constant over the training frames
