@@ -9,6 +9,8 @@ from scipy import ndimage
 
 from cforce.errors import ConfigError
 from cforce.preprocess import tvl1
+from cforce.preprocess.known_flow import end_point_error as epe
+from cforce.preprocess.known_flow import known_flow_pair, texture
 
 # The paper's Table II values (τ, nscales, warps, ε) and OpenCV's defaults otherwise, scale step 0.5.
 PARAMS = dict(tau=0.125, lambda_=0.15, theta=0.3, nscales=15, warps=9, epsilon=0.04,
@@ -23,40 +25,6 @@ def opencv_flow(frame0, frame1, p=PARAMS):
       p['innerIterations'], p['outerIterations'], p['scaleStep'], p['gamma'], p['medianFiltering'])
   # OpenCV multiplies float input by 255.
   return algo.calc(frame0 / 255.0, frame1 / 255.0, None), algo
-
-
-def texture(shape, seed):
-  """Smooth random texture with fine, middle and coarse detail, float32 in [20, 235]."""
-  rng = np.random.default_rng(seed)
-  img = np.zeros(shape)
-  for sigma, amp in [(1.0, 0.4), (2.5, 1.0), (6.0, 1.0)]:
-    n = ndimage.gaussian_filter(rng.standard_normal(shape), sigma)
-    img += amp * n / n.std()
-  img = (img - img.min()) / (img.max() - img.min())
-  return (20 + 215 * img).astype(np.float32)
-
-
-def known_flow_pair(shape, magnitude, seed=0):
-  """frame1 = texture, frame0(p) = frame1(p + flow(p)) by cubic splines, flow smooth and ~magnitude px."""
-  h, w = shape
-  frame1 = texture(shape, seed)
-  rng = np.random.default_rng(seed + 1)
-  yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-  flow = np.zeros((h, w, 2))
-  for c in range(2):
-    a = rng.uniform(-1, 1, 4)
-    flow[..., c] = 0.6 + 0.2 * a[0] + 0.3 * np.sin(2 * np.pi * (xx / w * a[1] + yy / h * a[2]) + 3 * a[3])
-  flow = (magnitude * flow).astype(np.float32)
-  frame0 = ndimage.map_coordinates(frame1.astype(np.float64), [yy + flow[..., 1], xx + flow[..., 0]],
-                                   order=3, mode='reflect').astype(np.float32)
-  return frame0, frame1, flow
-
-
-def epe(flow, truth, margin):
-  """Mean end-point error in px away from the border, where the truth leaves the frame."""
-  err = np.linalg.norm(flow - truth, axis=-1)
-  h, w = err.shape
-  return float(err[margin:h - margin, margin:w - margin].mean())
 
 
 @pytest.mark.parametrize('magnitude', [1.0, 8.0])

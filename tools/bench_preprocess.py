@@ -25,9 +25,9 @@ from typing import Callable
 import cv2
 import jax
 import numpy as np
-from scipy import ndimage
 
 from cforce.preprocess import tvl1
+from cforce.preprocess.known_flow import end_point_error, known_flow_pair
 
 # Paper Table II (τ, nscales, warps, ε); OpenCV's defaults otherwise, scale step 0.5.
 TVL1_PARAMS = dict(tau=0.125, lambda_=0.15, theta=0.3, nscales=15, warps=9, epsilon=0.04,
@@ -50,32 +50,6 @@ def median_time(fn: Callable[[], object], repeats: int) -> float:
     fn()
     times.append(time.perf_counter() - start)
   return statistics.median(times)
-
-
-def known_flow_pair(shape: tuple[int, int], magnitude: float, seed: int = 0):
-  """(frame0, frame1, flow): frame1 a smooth random texture in [20, 235], frame0(p) = frame1(p + flow(p))."""
-  h, w = shape
-  rng = np.random.default_rng(seed)
-  img = np.zeros(shape)
-  for sigma, amp in [(1.0, 0.4), (2.5, 1.0), (6.0, 1.0)]:
-    n = ndimage.gaussian_filter(rng.standard_normal(shape), sigma)
-    img += amp * n / n.std()
-  frame1 = (20 + 215 * (img - img.min()) / (img.max() - img.min())).astype(np.float32)
-  yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-  flow = np.zeros((h, w, 2))
-  for c in range(2):
-    a = rng.uniform(-1, 1, 4)
-    flow[..., c] = 0.6 + 0.2 * a[0] + 0.3 * np.sin(2 * np.pi * (xx / w * a[1] + yy / h * a[2]) + 3 * a[3])
-  flow = (magnitude * flow).astype(np.float32)
-  frame0 = ndimage.map_coordinates(frame1.astype(np.float64), [yy + flow[..., 1], xx + flow[..., 0]],
-                                   order=3, mode='reflect').astype(np.float32)
-  return frame0, frame1, flow
-
-
-def end_point_error(flow: np.ndarray, truth: np.ndarray, margin: int) -> float:
-  err = np.linalg.norm(flow - truth, axis=-1)
-  h, w = err.shape
-  return float(err[margin:h - margin, margin:w - margin].mean())
 
 
 # --------------------------------------------------------------------------------------------------
