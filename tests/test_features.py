@@ -49,7 +49,7 @@ def test_features_equal_direct_forward_and_are_cached(tmp_path):
   # Another backbone, flow stacking or dataset: another file.
   k = features.cache_key(model_cfg, 'shape', 2, 'w', features.dataset_identity(examples, INFO))
   assert k != features.cache_key(model_cfg, 'shape', 3, 'w', features.dataset_identity(examples, INFO))
-  assert k != features.cache_key(model_cfg, 'shape', 2, 'w', features.dataset_identity(examples[:2], INFO))
+  assert k != features.cache_key(model_cfg, 'shape', 2, 'w', features.dataset_identity(examples[:-1], INFO))
   model_cfg.backbone.width = 8
   assert k != features.cache_key(model_cfg, 'shape', 2, 'w', features.dataset_identity(examples, INFO))
 
