@@ -49,3 +49,10 @@ def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
       return 130
 
   return wrapper
+
+
+def print_help_if_asked(argv, flag_values, usage: str) -> None:
+  """`-h` / `--help` on an absl-flags CLI: prints the usage and its flags, then exits 0."""
+  if any(a in ("-h", "--help", "--helpshort", "--helpfull") for a in list(argv)[1:]):
+    print(usage.strip() + "\n\nflags:\n" + flag_values.main_module_help())
+    raise SystemExit(0)

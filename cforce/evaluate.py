@@ -35,7 +35,7 @@ from cforce import checkpoint as ckpt_lib
 from cforce import metrics as metrics_lib
 from cforce import plots
 from cforce import train as train_lib
-from cforce.errors import ConfigError, cli_main
+from cforce.errors import ConfigError, cli_main, print_help_if_asked
 
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred')
 _TEMPORAL = {'lstm': 'LSTMs', 'gru': 'GRUs', 'transformer': 'Transformer'}
@@ -190,6 +190,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   from absl import flags  # pylint: disable=g-import-not-at-top
   argv = list(sys.argv if argv is None else argv)
   fv = _define_flags()
+  print_help_if_asked(argv, fv, 'python -m cforce.evaluate --workdir DIR [--checkpoint best|latest|STEP] '
+                      '[--split test|val|train]\n       python -m cforce.evaluate --compare DIR1 DIR2 ... [--out DIR]')
   try:
     rest = fv(argv)[1:]
   except flags.Error as e:

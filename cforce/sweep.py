@@ -38,7 +38,7 @@ import numpy as np
 
 from cforce import checkpoint as ckpt_lib
 from cforce import train as train_lib
-from cforce.errors import ConfigError, cli_main
+from cforce.errors import ConfigError, cli_main, print_help_if_asked
 
 
 def grid_points(alphas: Sequence[float], betas: Sequence[float]) -> list[tuple[float, float]]:
@@ -245,6 +245,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   flags.DEFINE_string('beta', None, 'comma-separated β values, N (default config.sweep.beta)', flag_values=fv)
   flags.DEFINE_boolean('sequential', False, 'train the points one by one (no vmap)', flag_values=fv)
   flags.DEFINE_boolean('speedup', False, 'train both ways and report the vmap speed-up', flag_values=fv)
+  print_help_if_asked(argv, fv, 'python -m cforce.sweep --config experiments/X.py --workdir DIR '
+                      '[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--sequential | --speedup]')
   config = train_lib.parse_config_flags(argv, fv, holder)
   if not fv.workdir:
     raise ConfigError('--workdir: required (the sweep output folder)')

@@ -49,7 +49,7 @@ from cforce.data import features as features_lib
 from cforce.data import pipeline
 from cforce.data import recording
 from cforce.data import sim
-from cforce.errors import CforceError, ConfigError, cli_main
+from cforce.errors import CforceError, ConfigError, cli_main, print_help_if_asked
 from cforce.models import estimator
 from cforce.models import resnet
 
@@ -508,6 +508,8 @@ def _print_summary(res: dict) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
   argv = list(sys.argv if argv is None else argv)
   fv, holder = _define_flags(argv)
+  print_help_if_asked(argv, fv, 'python -m cforce.train --config experiments/X.py --workdir DIR '
+                      '[--config.FIELD=VALUE ...] [--folds]')
   config = parse_config_flags(argv, fv, holder)
   if not fv.workdir:
     raise ConfigError('--workdir: required (the run directory)')
