@@ -75,7 +75,7 @@ def base(name: str) -> ml_collections.ConfigDict:
 
   c.model = estimator.default_model_config(name)
   # The paper fine-tunes ImageNet / UCF101 ResNet101s; on a CPU the frozen backbone (features
-  # computed once, cforce.data.features) is what trains in minutes. False fine-tunes.
+  # computed once, cforce.models.features) is what trains in minutes. False fine-tunes.
   c.model.backbone.frozen = True
   c.model.backbone.weights = ''       # converted ImageNet weights (tools/convert_resnet.py); '' = random
   c.model.backbone.weights_flow = ''  # UCF101 flow weights; '' = `weights` with conv1 inflated to 2L

@@ -45,7 +45,7 @@ from cforce import losses
 from cforce import metrics as metrics_lib
 from cforce import prepare as prepare_lib
 from cforce.data import dataset
-from cforce.data import features as features_lib
+from cforce.models import features as features_lib
 from cforce.data import pipeline
 from cforce.data import recording
 from cforce.data import sim

@@ -1,4 +1,4 @@
-"""cforce.data.features: cached frozen-backbone features equal a direct forward pass; cache keys."""
+"""cforce.models.features: cached frozen-backbone features equal a direct forward pass; cache keys."""
 
 import pathlib
 import sys
@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 import tinydata
-from cforce.data import features
+from cforce.models import features
 from cforce.models import convert
 from cforce.models import estimator
 from cforce.models import resnet
