@@ -24,18 +24,15 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cforce.errors import CheckpointError, ConfigError
+from cforce.io import atomic_write_text
 
 CONFIG_FILE = 'config.json'
 
 
 def save_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict) -> pathlib.Path:
   """Writes DIR/config.json atomically; returns its path."""
-  path = pathlib.Path(workdir) / CONFIG_FILE
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(path.name + '.tmp')
-  tmp.write_text(config.to_json_best_effort(indent=2, sort_keys=True) + '\n')
-  os.replace(tmp, path)
-  return path
+  return atomic_write_text(pathlib.Path(workdir) / CONFIG_FILE,
+                           config.to_json_best_effort(indent=2, sort_keys=True) + '\n')
 
 
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:

@@ -36,6 +36,7 @@ from cforce import metrics as metrics_lib
 from cforce import plots
 from cforce import train as train_lib
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
+from cforce.io import atomic_write_text
 
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred')
 _TEMPORAL = {'lstm': 'LSTMs', 'gru': 'GRUs', 'transformer': 'Transformer'}
@@ -166,9 +167,7 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
                  f'{b["q3"]:.4f} | {b["min"]:.5f} | {b["max"]:.4f} | {b["iqr"]:.4f} |')
   plots.error_boxplot(out_dir / 'boxplot.png', abs_errors)
   table = '\n'.join(lines) + '\n'
-  tmp = out_dir / '.table.md.tmp'
-  tmp.write_text(table)
-  os.replace(tmp, out_dir / 'table.md')
+  atomic_write_text(out_dir / 'table.md', table)
   return table
 
 

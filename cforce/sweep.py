@@ -39,6 +39,7 @@ import numpy as np
 from cforce import checkpoint as ckpt_lib
 from cforce import train as train_lib
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
+from cforce.io import atomic_write_text
 
 
 def grid_points(alphas: Sequence[float], betas: Sequence[float]) -> list[tuple[float, float]]:
@@ -212,13 +213,9 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
     diffs = [abs(a['val_mae'] - b['val_mae']) for a, b in zip(rows['vmapped'], rows['sequential'])
              if math.isfinite(a['val_mae']) and math.isfinite(b['val_mae'])]
     out['max_abs_diff_val_mae'] = max(diffs) if diffs else float('nan')
-  tmp = workdir / '.results.json.tmp'
-  tmp.write_text(json.dumps(out, indent=2) + '\n')
-  os.replace(tmp, workdir / 'results.json')
+  atomic_write_text(workdir / 'results.json', json.dumps(out, indent=2) + '\n')
   table = results_table(out['rows'])
-  tmp = workdir / '.results.md.tmp'
-  tmp.write_text(table)
-  os.replace(tmp, workdir / 'results.md')
+  atomic_write_text(workdir / 'results.md', table)
   out['table'] = table
   return out
 

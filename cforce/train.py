@@ -52,6 +52,7 @@ from cforce.data import sim
 from cforce.errors import CforceError, ConfigError, cli_main, print_help_if_asked
 from cforce.models import estimator
 from cforce.models import resnet
+from cforce.io import atomic_write_text
 
 Batch = dict[str, np.ndarray]
 State = dict[str, Any]
@@ -442,9 +443,7 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -
   for m in ('mae', 'mse', 'rmse'):
     v = np.array([r[m] for r in rows])
     summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
-  tmp = workdir / 'cv.json.tmp'
-  tmp.write_text(json.dumps(summary, indent=2) + '\n')
-  os.replace(tmp, workdir / 'cv.json')
+  atomic_write_text(workdir / 'cv.json', json.dumps(summary, indent=2) + '\n')
   return summary
 
 

@@ -37,7 +37,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from cforce.preprocess import morphology
+from cforce.preprocess import color, morphology
 
 THRESHOLD = 0.6
 ELECTRODE_WIDTH_MM = 2.0
@@ -76,10 +76,7 @@ def fold_deg(a: jax.Array) -> jax.Array:
   return 90.0 - jnp.mod(90.0 - a, 180.0)
 
 
-def gray(frame: jax.Array) -> jax.Array:
-  """(..., H, W, 3) RGB (any range) -> (..., H, W) float32 luma, same range."""
-  f = jnp.asarray(frame, jnp.float32)
-  return 0.299 * f[..., 0] + 0.587 * f[..., 1] + 0.114 * f[..., 2]
+gray = color.rgb_to_gray
 
 
 def orientation_deg(mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

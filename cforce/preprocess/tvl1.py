@@ -39,18 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from cforce.errors import ConfigError
+from cforce.preprocess.color import rgb_to_gray  # noqa: F401  (frames -> TV-L1 input)
 
-# cv2.COLOR_RGB2GRAY weights (ITU-R BT.601).
-_GRAY_WEIGHTS = (0.299, 0.587, 0.114)
 _MIN_LEVEL_SIDE = 16
 _CUBIC_A = -0.75
-
-
-def rgb_to_gray(frames: jax.Array) -> jax.Array:
-  """RGB (..., 3) uint8 or float in [0, 255] -> gray (...) float32 in [0, 255], cv2.COLOR_RGB2GRAY weights."""
-  frames = jnp.asarray(frames, jnp.float32)
-  w = jnp.asarray(_GRAY_WEIGHTS, jnp.float32)
-  return frames @ w
 
 
 def pyramid_shapes(height: int, width: int, nscales: int, scaleStep: float) -> list[tuple[int, int]]:

@@ -22,16 +22,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import shutil
-import tempfile
 
 import numpy as np
 
 from cforce.data.sim import mechanics
 from cforce.data.sim import presets
 from cforce.data.sim import render
+from cforce.io import atomic_write_text
 
 _MAX_TRIES = 50
 _CLEARANCE_MM = 1.1  # the tube's radius plus a margin, for parts other than the tip
@@ -258,8 +257,5 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
   allf = np.concatenate(forces)
   stats = {**force_stats(allf), "num_frames": int(allf.shape[0]), "num_sequences": n,
            "preset": preset, "seed": int(seed), "table_i": TABLE_I}
-  fd, tmp = tempfile.mkstemp(prefix=".stats.", suffix=".json", dir=out)
-  with os.fdopen(fd, "w") as f:
-    f.write(json.dumps(stats, indent=2, sort_keys=True) + "\n")
-  os.replace(tmp, out / "stats.json")
+  atomic_write_text(out / "stats.json", json.dumps(stats, indent=2, sort_keys=True) + "\n")
   return stats
