@@ -16,13 +16,17 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   data.split 'paper' | 'kfold', data.paper_test_each (4 longest + 4 shortest), data.num_folds,
   data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches
   data.features_dir        cached frozen-backbone features; '' = <data.dir>/features
-  data.standardize_features  z-score the cached features with the training split's statistics
   model.*                  see cforce.models.estimator; model.flow_stack follows data.flow_stack;
-                           model.backbone.weights / weights_flow: converted ResNet folders
+                           model.backbone.weights / weights_flow: converted ResNet folders;
+                           model.standardize: z-score tip angle, cached features and force with the
+                           training split's statistics, saved in the checkpoint (`stats` collection)
   loss.kind 'mae'|'mse', loss.alpha, loss.beta [N]      (cforce.losses)
   optim.learning_rate, optim.b1, optim.b2               (Adam)
-  train.epochs, train.batch_size [sequences], train.early_stopping_patience [epochs, 0 = off],
-  train.keep_checkpoints, train.evaluate (run the test-split evaluation when training ends)
+  optim.schedule 'constant'|'warmup_cosine', optim.warmup_steps, optim.clip_norm, optim.weight_decay
+  train.epochs or train.steps, train.batch_size [sequences], train.eval_every [epochs],
+  train.early_stopping_patience [epochs, 0 = off], train.keep_checkpoints, train.log_train_mae,
+  train.window [frames; random training windows, 0 = whole sequences],
+  train.evaluate (run the test-split evaluation when training ends)
   sweep.alpha, sweep.beta  the grid of `python -m cforce.sweep`
 """
 
@@ -71,7 +75,6 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.pad_multiple = 32
   c.data.bucket_batches = 4
   c.data.features_dir = ''
-  c.data.standardize_features = True
 
   c.model = estimator.default_model_config(name)
   # The paper fine-tunes ImageNet / UCF101 ResNet101s; on a CPU the frozen backbone (features
@@ -90,9 +93,17 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.optim.learning_rate = lr
   c.optim.b1 = 0.9
   c.optim.b2 = 0.999
+  c.optim.schedule = 'constant'     # the paper's; 'warmup_cosine' for short runs (cforce.train.schedule)
+  c.optim.warmup_steps = 0
+  c.optim.clip_norm = 0.0           # global-norm gradient clipping, 0 = off
+  c.optim.weight_decay = 0.0        # > 0: AdamW
 
   c.train = ml_collections.ConfigDict()
   c.train.epochs = 100
+  c.train.steps = 0                 # > 0: train this many steps (rounded up to epochs) instead
+  c.train.eval_every = 1            # epochs between validation / checkpoint / log line
+  c.train.log_train_mae = True      # the training split's MAE in every log line (learning curves)
+  c.train.window = 0                # > 0: train on random windows of this many frames (augmentation)
   c.train.batch_size = 8
   c.train.early_stopping_patience = 15
   c.train.keep_checkpoints = 3

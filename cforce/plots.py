@@ -30,15 +30,19 @@ def _save(fig, path: str | os.PathLike) -> pathlib.Path:
 
 
 def force_over_time(path: str | os.PathLike, t: np.ndarray, measured: np.ndarray,
-                    predicted: np.ndarray, title: str) -> pathlib.Path:
+                    predicted: np.ndarray, title: str,
+                    baselines: Mapping[str, np.ndarray] | None = None) -> pathlib.Path:
   """Figs 6–7: predicted vs measured force of one sequence, one subplot per axis.
 
   Args:
     t: (T,) frame times, s. measured, predicted: (T, 2) force, N.
+    baselines: {name: (T, 2) force, N} drawn as thin dotted lines beside the network's prediction.
   """
   fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
   for i, ax in enumerate(axes):
     ax.plot(t, measured[:, i], color='k', lw=1.2, label='measured')
+    for (name, b), color in zip((baselines or {}).items(), ('tab:gray', 'tab:blue', 'tab:green')):
+      ax.plot(t, b[:, i], color=color, lw=0.9, ls=':', label=f'{name} baseline')
     ax.plot(t, predicted[:, i], color='tab:red', lw=1.0, ls='--', label='predicted')
     ax.set_ylabel(f'F{AXIS_LABELS[i].lower()} (N)')
     ax.grid(alpha=0.3)

@@ -78,9 +78,11 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
   t_start = time.time()
   first_epochs, steady = 0.0, 0.0
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
-  model, tx = train_lib.build_model(config), train_lib.make_optimizer(config)
+  epochs, steps_per_epoch = train_lib.duration(config, len(data.split.train))
+  model = train_lib.build_model(config)
+  tx = train_lib.make_optimizer(config, epochs * steps_per_epoch)
   _, first = train_lib.batches_of(data, data.split.train[:1], config)
-  state0 = train_lib.init_state(config, model, tx, next(first))
+  state0 = train_lib.init_state(config, model, tx, next(first), train_lib.data_statistics(data, config))
   step = train_lib.make_train_step(model, tx, config)
   predict = train_lib.make_predict(model, config)
   # Per-model values carry a leading K axis on the host side in both modes; sequentially the device
@@ -115,7 +117,6 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
       return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state0)
 
   patience = config.train.early_stopping_patience
-  steps_per_epoch = -(-len(data.split.train) // config.train.batch_size)
   results = []
   for group in groups:
     k = len(group)
@@ -129,11 +130,11 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
     diverged = np.zeros(k, bool)
     best_vars = jax.device_get(stacked(train_lib.variables_of(states)))
     desc = f'{len(group)} points vmapped' if vmapped else f'alpha={group[0][0]:g} beta={group[0][1]:g}'
-    bar = tqdm(total=steps_per_epoch * config.train.epochs, desc=desc, unit='step', file=sys.stderr,
+    bar = tqdm(total=steps_per_epoch * epochs, desc=desc, unit='step', file=sys.stderr,
                disable=not progress, dynamic_ncols=True)
     t_group = time.time()
     epoch_ends = []
-    for epoch in range(config.train.epochs):
+    for epoch in range(epochs):
       for batch in train_lib.batches_of(data, data.split.train, config, epoch=epoch)[1]:
         states, loss = step_k(states, batch, alphas, betas)
         loss = np.asarray(loss)

@@ -40,6 +40,7 @@ import optax
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
+from cforce import baselines as baselines_lib
 from cforce import checkpoint as ckpt_lib
 from cforce import losses
 from cforce import metrics as metrics_lib
@@ -149,47 +150,51 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
   info = dataset.dataset_info(data_dir)
   split = pipeline.make_split(examples, config.data, config.seed)
   mods = tuple(config.model.modalities)
+  geometry = bool(config.model.get('use_geometry', False))
   if config.model.backbone.frozen:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
                                      cache_dir=config.data.features_dir, seed=config.seed)
-    if config.data.get('standardize_features', False):
-      feats = {m: standardize(feats[m], split.train) for m in mods}
-    items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods})
+    items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry)
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
 
   def prepare(example):
-    return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack)
+    return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry)
 
   return Data(examples, split, examples, prepare, info)
 
 
-def standardize(feats: Sequence[np.ndarray], train: Sequence[int]) -> list[np.ndarray]:
-  """Per-dimension z-scores of cached features, with the mean and std of the training frames.
-
-  A frozen backbone's pooled features can sit on any scale (a randomly initialised ResNet101 gives
-  values ~1e4 with tiny frame-to-frame variation); fixed statistics of the training split bring
-  them to unit scale without looking at validation or test frames. Dimensions constant over the
-  training frames become 0.
-  """
-  x = np.concatenate([feats[i] for i in train]).astype(np.float64)
-  mean, std = x.mean(0), x.std(0)
-  scale = np.where(std > 1e-6 * max(float(np.abs(mean).max()), 1.0), std, np.inf)
-  return [((f - mean) / scale).astype(np.float32) for f in feats]
+def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
+  """The estimator's `stats` collection from the training split (None when model.standardize is off):
+  tip angle and force always, cached features of a frozen backbone per modality."""
+  if not config.model.get('standardize', False):
+    return None
+  keys = tuple(config.model.modalities) if config.model.backbone.frozen else ()
+  if config.model.get('use_geometry', False):
+    keys += ('geometry',)
+  items = data.items if data.prepare is None else [
+      {k: v for k, v in data.prepare(data.items[i]).items() if k in ('angle', 'force', 'geometry')}
+      if i in set(data.split.train) else None for i in range(len(data.items))]
+  return pipeline.input_statistics(items, data.split.train, keys)
 
 
 def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None):
   """Padded batches of `indices`: shuffled (and length-bucketed) for a training epoch when `epoch`
-  is given, in order otherwise."""
+  is given, in order otherwise. In a training epoch with train.window = W > 0 every sequence is cut
+  to a random window of W consecutive frames (`pipeline.random_windows`)."""
+  prepare = data.prepare
   if epoch is None:
     order = [list(indices[s:s + config.train.batch_size])
              for s in range(0, len(indices), config.train.batch_size)]
   else:
     order = pipeline.epoch_batches(indices, config.train.batch_size, seed=config.seed, epoch=epoch,
                                    lengths=data.lengths, bucket_batches=config.data.bucket_batches)
+    window = int(config.train.get('window', 0))
+    if window > 0:
+      prepare = pipeline.random_windows(window, seed=config.seed, epoch=epoch, prepare=data.prepare)
   return order, pipeline.iterate_batches(data.items, order, config.train.batch_size,
-                                         config.data.pad_multiple, data.prepare)
+                                         config.data.pad_multiple, prepare)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -203,6 +208,8 @@ def build_model(config):
 def model_inputs(batch: Mapping[str, jnp.ndarray], model_cfg) -> dict[str, jnp.ndarray]:
   """The estimator's `inputs` from a batch: features as they are, uint8 images normalised."""
   out = {'angle': batch['angle']}
+  if 'geometry' in batch:
+    out['geometry'] = batch['geometry']
   for m in model_cfg.modalities:
     x = batch[m]
     if not model_cfg.backbone.frozen:
@@ -212,15 +219,46 @@ def model_inputs(batch: Mapping[str, jnp.ndarray], model_cfg) -> dict[str, jnp.n
   return out
 
 
-def make_optimizer(config) -> optax.GradientTransformation:
-  return optax.adam(config.optim.learning_rate, b1=config.optim.b1, b2=config.optim.b2)
+def schedule(config, total_steps: int) -> optax.Schedule:
+  """The learning rate per step: optim.schedule 'constant' (the paper's), or 'warmup_cosine' — linear
+  warm-up from 0 over optim.warmup_steps, then a cosine decay to 0 at `total_steps`."""
+  o = config.optim
+  lr = float(o.learning_rate)
+  if o.get('schedule', 'constant') == 'constant':
+    return optax.constant_schedule(lr)
+  warmup = int(min(o.get('warmup_steps', 0), max(total_steps - 1, 0)))
+  return optax.warmup_cosine_decay_schedule(0.0, lr, warmup_steps=warmup,
+                                            decay_steps=max(total_steps, warmup + 1), end_value=0.0)
 
 
-def init_state(config, model, tx: optax.GradientTransformation, batch: Batch) -> State:
-  """The training state before the first step, a pure function of config.seed.
+def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
+  """Adam (AdamW with optim.weight_decay > 0) on `schedule`, after clipping the gradient's global norm
+  at optim.clip_norm (0 = no clipping)."""
+  o = config.optim
+  lr = schedule(config, total_steps)
+  wd = float(o.get('weight_decay', 0.0))
+  opt = (optax.adamw(lr, b1=o.b1, b2=o.b2, weight_decay=wd) if wd > 0
+         else optax.adam(lr, b1=o.b1, b2=o.b2))
+  clip = float(o.get('clip_norm', 0.0))
+  return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
 
-  {'params', 'opt_state', 'step', 'epoch', 'best_val', 'bad_epochs', 'stopped', 'rng'} plus
-  'model_state' (e.g. BatchNorm statistics) when the model has any.
+
+def duration(config, num_train: int) -> tuple[int, int]:
+  """(epochs, steps per epoch) of a run over `num_train` training sequences: train.steps when it is
+  set (rounded up to whole epochs), else train.epochs."""
+  per_epoch = -(-num_train // config.train.batch_size)
+  steps = int(config.train.get('steps', 0))
+  epochs = -(-steps // per_epoch) if steps > 0 else int(config.train.epochs)
+  return epochs, per_epoch
+
+
+def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
+               stats: Mapping[str, np.ndarray] | None = None) -> State:
+  """The training state before the first step, a pure function of config.seed (and `stats`).
+
+  {'params', 'opt_state', 'step', 'epoch', 'epoch_logged', 'best_val', 'bad_epochs', 'stopped', 'rng'} plus
+  'model_state': the estimator's `stats` collection (`stats`, e.g. from `data_statistics`, replacing
+  its identity initialisation) and BatchNorm statistics when the model has any.
   """
   key = jax.random.PRNGKey(config.seed)
   k_params, k_dropout = jax.random.split(jax.random.fold_in(key, 0))
@@ -229,11 +267,15 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch) ->
   variables = init({'params': k_params, 'dropout': k_dropout}, batch)
   variables = dict(variables)
   params = variables.pop('params')
+  if stats is not None:
+    ckpt_lib.check_same_tree(dict(stats), variables['stats'], 'input statistics')
+    variables['stats'] = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
   if not config.model.backbone.frozen:
     params, variables = load_backbone_weights(config, params, variables)
   state = {
       'params': params, 'opt_state': tx.init(params), 'step': jnp.int32(0), 'epoch': jnp.int32(0),
       'best_val': jnp.float32(np.inf), 'bad_epochs': jnp.int32(0), 'stopped': jnp.int32(0),
+      'epoch_logged': jnp.int32(0),
       'rng': jax.random.fold_in(key, 1),
   }
   if variables:
@@ -356,9 +398,10 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   data = data or load_data(config)
   if not data.split.train:
     raise ConfigError(f'{config.data.dir}: the {config.data.split} split leaves no training sequence')
-  model, tx = build_model(config), make_optimizer(config)
+  epochs, steps_per_epoch = duration(config, len(data.split.train))
+  model, tx = build_model(config), make_optimizer(config, epochs * steps_per_epoch)
   _, first = batches_of(data, data.split.train[:1], config)
-  state = init_state(config, model, tx, next(first))
+  state = init_state(config, model, tx, next(first), data_statistics(data, config))
   ckpts = ckpt_lib.Checkpoints(workdir, keep=config.train.keep_checkpoints)
   if ckpts.latest_step() is not None:
     state, step = ckpts.restore(state, 'latest')
@@ -367,17 +410,18 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0)
   predict_fn = jax.jit(make_predict(model, config))
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
-  steps_per_epoch = -(-len(data.split.train) // config.train.batch_size)
   patience = config.train.early_stopping_patience
+  every = max(1, int(config.train.get('eval_every', 1)))
   writer = SummaryWriter(str(workdir / 'tensorboard'))
-  bar = tqdm(total=steps_per_epoch * config.train.epochs, initial=int(state['step']), unit='step',
+  bar = tqdm(total=steps_per_epoch * epochs, initial=int(state['step']), unit='step',
              desc=config.model.name, file=sys.stderr, dynamic_ncols=True)
+  total_count = None
   try:
-    for epoch in range(int(state['epoch']), config.train.epochs):
+    for epoch in range(int(state['epoch']), epochs):
       if int(state['stopped']):
         break
-      t0 = time.time()
-      total, count = 0.0, 0
+      if total_count is None:  # the first epoch since the last log line
+        t0, total_count = time.time(), [0.0, 0]
       for batch in batches_of(data, data.split.train, config, epoch=epoch)[1]:
         state, loss = step_fn(state, batch, alpha, beta)
         loss = float(loss)
@@ -386,22 +430,33 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
           kept = f'the last good checkpoint is step {last}' if last is not None else 'no checkpoint was written'
           raise NonFiniteLossError(f'{workdir}: training loss is {loss} at step {int(state["step"])} '
                                    f'(epoch {epoch + 1}); stopped, {kept}')
-        total, count = total + loss, count + 1
+        total_count[0] += loss
+        total_count[1] += 1
         bar.update(1)
         bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
-      record = {'epoch': epoch + 1, 'step': int(state['step']), 'train_loss': total / max(count, 1)}
+      state['epoch'] = jnp.int32(epoch + 1)
+      if (epoch + 1) % every and epoch + 1 < epochs:
+        continue  # validation, checkpoint and log line every `every` epochs and after the last
+      since = epoch + 1 - int(state['epoch_logged'])
+      record = {'epoch': epoch + 1, 'step': int(state['step']),
+                'train_loss': total_count[0] / max(total_count[1], 1)}
+      total_count = None
+      variables = variables_of(state)
+      if config.train.get('log_train_mae', True):
+        record['train_mae'] = split_metrics(predict_sequences(predict_fn, variables, data, data.split.train,
+                                                              config), data, data.split.train)['mae']
       if data.split.val:
-        vm = split_metrics(predict_sequences(predict_fn, variables_of(state), data, data.split.val,
-                                             config), data, data.split.val)
+        vm = split_metrics(predict_sequences(predict_fn, variables, data, data.split.val, config),
+                           data, data.split.val)
         record.update(val_mae=vm['mae'], val_mse=vm['mse'], val_rmse=vm['rmse'])
         val = vm['mae']
       else:  # no validation sequences: the latest epoch is the best one
         val = -float(epoch)
       improved = val < float(state['best_val'])
       state['best_val'] = jnp.float32(min(val, float(state['best_val'])))
-      state['bad_epochs'] = jnp.int32(0 if improved else int(state['bad_epochs']) + 1)
+      state['bad_epochs'] = jnp.int32(0 if improved else int(state['bad_epochs']) + since)
       state['stopped'] = jnp.int32(bool(patience) and int(state['bad_epochs']) >= patience)
-      state['epoch'] = jnp.int32(epoch + 1)
+      state['epoch_logged'] = jnp.int32(epoch + 1)
       record['time_s'] = time.time() - t0
       ckpts.save(int(state['step']), state, metrics={'val_mae': float(val)}, is_best=improved)
       _log(workdir, writer, record)
@@ -425,7 +480,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   out = {'workdir': str(workdir), 'step': int(state['step']), 'epochs': int(state['epoch']),
          'best_val_mae': float(state['best_val'])}
   if config.train.evaluate:
-    from cforce import evaluate  # pylint: disable=g-import-not-at-top
+    from cforce import evaluate  # pylint: disable=g-import-not-at-top  (evaluate imports train)
     out['test'] = evaluate.evaluate(workdir, checkpoint='best', split='test', data=data)
   return out
 
@@ -438,9 +493,11 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -
     c = ml_collections.ConfigDict(config.to_dict())
     c.data.split, c.data.fold, c.train.evaluate = 'kfold', k, True
     res = train_and_evaluate(c, workdir / f'fold{k}')
-    rows.append({'fold': k, **{m: res['test'][m] for m in ('mae', 'mse', 'rmse')}})
+    t = res['test']
+    rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
+                 **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']}})
   summary = {'folds': rows}
-  for m in ('mae', 'mse', 'rmse'):
+  for m in [k for k in rows[0] if k != 'fold']:
     v = np.array([r[m] for r in rows])
     summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
   atomic_write_text(workdir / 'cv.json', json.dumps(summary, indent=2) + '\n')
@@ -499,6 +556,7 @@ def _print_summary(res: dict) -> None:
   if t:
     print(f'test  MAE {t["mae"]:.4f} N   MSE {t["mse"]:.6f} N²   RMSE {t["rmse"]:.4f} N   '
           f'(X MAE {t["x"]["mae"]:.4f}, Z MAE {t["z"]["mae"]:.4f}; MAE {t["mae_pct_range"]:.2f} % of range)')
+    print(baselines_lib.summary(t))
     print(f'metrics: {t["files"]["metrics"]}')
     print(f'figures: {", ".join(t["files"]["figures"])}')
 
@@ -515,8 +573,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   enable_compilation_cache()
   if fv.folds:
     s = train_folds(config, fv.workdir)
-    for m in ('mae', 'mse', 'rmse'):
-      print(f'cv {m.upper()}: {s[m]["mean"]:.4f} ± {s[m]["std"]:.4f}')
+    for m in [k for k in s if k != 'folds']:
+      print(f'cv {m.upper().replace("_", " ")}: {s[m]["mean"]:.4f} ± {s[m]["std"]:.4f}')
     print(f'summary: {pathlib.Path(fv.workdir) / "cv.json"}')
     return 0
   t0 = time.time()

@@ -23,7 +23,6 @@ def get_config():
   c.data.paper_test_each = 2
   c.data.val_fraction = 0.2
   c.data.pad_multiple = 48          # the small preset's 20–40 frames: one padded length, one compile
-  c.data.standardize_features = False  # 10 training sequences overfit z-scored features in a few epochs
   c.model.backbone.depth = 18
   c.model.backbone.width = 16
   c.model.shape_dense = 128

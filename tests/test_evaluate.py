@@ -65,6 +65,22 @@ def test_metrics_equal_numpy_from_saved_predictions(runs):
   assert res['test']['mae'] == pytest.approx(m['mae'])
 
 
+def test_baselines_fitted_on_the_training_split(runs):
+  """metrics.json's baseline rows equal NumPy on the CSV's baseline columns; the median baseline is
+  the training split's median force, and the ratios are network MAE / baseline MAE."""
+  workdir, _ = runs['a']
+  m = json.loads((workdir / 'eval' / 'metrics.json').read_text())
+  config = checkpoint.load_config(workdir)
+  data = train.load_data(config)
+  train_force = np.concatenate([data.examples[i]['force'] for i in data.split.train])
+  for b in ('median', 'ridge'):
+    pred, target = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv', b)
+    np.testing.assert_allclose(m['baselines'][b]['mae'], np.abs(pred - target).mean(), rtol=1e-6)
+    np.testing.assert_allclose(m['ratio'][b], m['mae'] / m['baselines'][b]['mae'], rtol=1e-9)
+  pred, _ = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv', 'median')
+  np.testing.assert_allclose(pred, np.broadcast_to(np.median(train_force, 0), pred.shape), rtol=1e-6)
+
+
 def test_predictions_match_a_fresh_forward_pass(runs):
   """The CSV holds the restored best checkpoint's predictions, frame by frame."""
   workdir, _ = runs['a']
@@ -76,8 +92,8 @@ def test_predictions_match_a_fresh_forward_pass(runs):
   ckpts.close()
   i = data.split.test[0]
   batch = train.pipeline.collate([data.items[i]], 1, 1)
-  pred = np.asarray(model.apply({'params': raw['params']}, train.model_inputs(batch, config.model),
-                                batch['mask']))[0]
+  pred = np.asarray(model.apply({'params': raw['params'], **raw['model_state']},
+                                train.model_inputs(batch, config.model), batch['mask']))[0]
   csv_pred, csv_target = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv')
   n = data.lengths[i]
   np.testing.assert_allclose(csv_pred[:n], pred, rtol=1e-5, atol=1e-6)
@@ -98,6 +114,11 @@ def test_cli_latest_and_compare(runs, capsys, monkeypatch):
   assert len(rows) == 2 and '| LSTMs | - | Shape |' in rows[0]
   ma = json.loads((wa / 'eval' / 'metrics.json').read_text())
   assert f'{ma["mae"]:.4f}' in rows[0]
+  assert f'{ma["ratio"]["median"]:.2f}×' in rows[0] and f'{ma["ratio"]["ridge"]:.2f}×' in rows[0]
+  # Both runs share a split: one row per baseline, with the MAE evaluate wrote for it.
+  base = {b: [l for l in table.splitlines() if l.startswith(f'| {b} baseline ')] for b in ('median', 'ridge')}
+  for b, found in base.items():
+    assert len(found) == 1 and f'{ma["baselines"][b]["mae"]:.4f}' in found[0]
   assert (outdir / 'boxplot.png').stat().st_size > 1000 and (outdir / 'table.md').is_file()
 
 

@@ -46,7 +46,7 @@ def _leaves(tree):
 def test_train_step_lowers_the_loss(data_dir):
   config = train.resolve_config(_config(data_dir))
   data = train.load_data(config)
-  model, tx = train.build_model(config), train.make_optimizer(config)
+  model, tx = train.build_model(config), train.make_optimizer(config, 100)
   _, it = train.batches_of(data, data.split.train[:2], config)
   batch = next(it)
   state = train.init_state(config, model, tx, batch)
@@ -170,7 +170,7 @@ def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
   config = train.resolve_config(config)
   data = train.load_data(config)
   assert data.prepare is not None and data.items[0]['shape'].dtype == np.uint8
-  model, tx = train.build_model(config), train.make_optimizer(config)
+  model, tx = train.build_model(config), train.make_optimizer(config, 100)
   _, it = train.batches_of(data, data.split.train[:2], config)
   batch = next(it)
   assert batch['shape'].shape[2:] == (16, 16, 3)
@@ -188,10 +188,58 @@ def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
   assert any(not np.array_equal(a, b) for a, b in zip(before, after))  # the backbone is trained
 
 
-def test_standardize_uses_training_frames_only():
-  feats = [np.array([[1.0, 5.0], [3.0, 5.0]]), np.array([[5.0, 5.0]]), np.array([[100.0, 7.0]])]
-  out = train.standardize(feats, train=[0, 1])
-  x = np.array([1.0, 3.0, 5.0])
-  np.testing.assert_allclose(out[0][:, 0], (np.array([1.0, 3.0]) - x.mean()) / x.std(), rtol=1e-6)
-  np.testing.assert_allclose(out[2][0, 0], (100.0 - x.mean()) / x.std(), rtol=1e-6)
-  np.testing.assert_array_equal(out[2][:, 1], 0.0)  # constant over the training frames
+def test_input_statistics_use_training_frames_only():
+  from cforce.data import pipeline
+  items = [{'angle': np.array([10.0, 30.0]), 'force': np.array([[0.1, -0.2], [0.3, -0.2]]),
+            'shape': np.array([[1.0, 5.0], [3.0, 5.0]])},
+           {'angle': np.array([50.0]), 'force': np.array([[0.5, -0.2]]), 'shape': np.array([[5.0, 5.0]])},
+           {'angle': np.array([900.0]), 'force': np.array([[9.0, 9.0]]), 'shape': np.array([[100.0, 7.0]])}]
+  s = pipeline.input_statistics(items, [0, 1], ['shape'])
+  a = np.deg2rad([10.0, 30.0, 50.0])
+  np.testing.assert_allclose([s['angle_mean'], s['angle_std']], [a.mean(), a.std()], rtol=1e-6)
+  np.testing.assert_allclose(s['force_mean'], [0.3, -0.2], rtol=1e-6)
+  np.testing.assert_allclose(s['force_std'], [np.std([0.1, 0.3, 0.5]), 1.0], rtol=1e-6)  # constant → 1
+  np.testing.assert_allclose(s['shape_mean'], [3.0, 5.0], rtol=1e-6)
+  np.testing.assert_allclose(s['shape_std'], [np.std([1.0, 3.0, 5.0]), 1.0], rtol=1e-6)
+
+
+def test_statistics_live_in_the_checkpointed_variables(data_dir):
+  """The training split's statistics replace the identity, shift the output by force_mean and scale it
+  by force_std, and standardize=False leaves the identity."""
+  config = train.resolve_config(_config(data_dir))
+  data = train.load_data(config)
+  stats = train.data_statistics(data, config)
+  assert set(stats) == {'angle_mean', 'angle_std', 'force_mean', 'force_std', 'shape_mean', 'shape_std'}
+  model, tx = train.build_model(config), train.make_optimizer(config, 100)
+  _, it = train.batches_of(data, data.split.train[:2], config)
+  batch = next(it)
+  state = train.init_state(config, model, tx, batch, stats)
+  for k, v in stats.items():
+    np.testing.assert_array_equal(state['model_state']['stats'][k], v)
+  predict = jax.jit(train.make_predict(model, config))
+  pred = np.asarray(predict(train.variables_of(state), batch))
+  ident = jax.tree_util.tree_map(lambda x: x, train.variables_of(state))
+  ident['stats'] = dict(ident['stats'], force_mean=jnp.zeros(2), force_std=jnp.ones(2))
+  raw = np.asarray(predict(ident, batch))
+  m = batch['mask']
+  np.testing.assert_allclose(pred[m], stats['force_mean'] + stats['force_std'] * raw[m], rtol=1e-5, atol=1e-7)
+  config.model.standardize = False
+  assert train.data_statistics(data, config) is None
+
+
+def test_warmup_cosine_schedule():
+  c = _config('unused')
+  c.optim.schedule, c.optim.learning_rate, c.optim.warmup_steps = 'warmup_cosine', 1e-2, 10
+  lr = train.schedule(c, 110)
+  assert float(lr(0)) == 0.0 and abs(float(lr(10)) - 1e-2) < 1e-9
+  assert abs(float(lr(60)) - 5e-3) < 1e-6 and float(lr(110)) < 1e-9
+  c.optim.schedule = 'constant'
+  assert float(train.schedule(c, 110)(77)) == 1e-2
+
+
+def test_steps_set_the_duration():
+  c = _config('unused')
+  c.train.batch_size, c.train.epochs = 4, 3
+  assert train.duration(c, 10) == (3, 3)
+  c.train.steps = 20
+  assert train.duration(c, 10) == (7, 3)  # 20 steps of 3 per epoch, rounded up to whole epochs

@@ -120,6 +120,48 @@ def make_split(examples: Sequence[Mapping], data_cfg, seed: int) -> Split:
 
 
 # --------------------------------------------------------------------------------------------------
+# Standardisation statistics.
+
+
+def _mean_std(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Per-column mean and std of (N, D) float64; a column constant over N gets std 1 (it is then only
+  centred: dividing by ~0 would blow up the smallest deviation on unseen frames)."""
+  mean, std = x.mean(0), x.std(0)
+  floor = 1e-6 * np.maximum(np.abs(mean), 1.0)
+  return mean, np.where(std > floor, std, 1.0)
+
+
+def input_statistics(items: Sequence[Mapping[str, np.ndarray]], indices: Sequence[int],
+                     feature_keys: Sequence[str] = ()) -> dict[str, np.ndarray]:
+  """Mean and std of a network's inputs and targets over the frames of the sequences `indices`.
+
+  Args:
+    items: per-sequence inputs (`sequence_inputs`): 'angle' (T,) degrees, 'force' (T, 2) N, and
+      (T, F) cached features or shape moments under each of `feature_keys`.
+    indices: the training sequences; no other sequence's frames enter.
+
+  Returns:
+    The `stats` collection of `cforce.models.estimator.Estimator`, float32: angle_mean/_std () in rad,
+    force_mean/_std (2,) N, {key}_mean/_std (F,) for each feature key.
+  """
+  if not indices:
+    raise ValueError('no training sequences to take statistics from')
+  out = {}
+
+  def put(name, x):
+    mean, std = _mean_std(np.asarray(x, np.float64).reshape(len(x), -1))
+    shape = np.shape(x)[1:]
+    out[f'{name}_mean'] = mean.reshape(shape).astype(np.float32)
+    out[f'{name}_std'] = std.reshape(shape).astype(np.float32)
+
+  put('angle', np.deg2rad(np.concatenate([np.asarray(items[i]['angle'], np.float64) for i in indices])))
+  put('force', np.concatenate([items[i]['force'] for i in indices]))
+  for key in feature_keys:
+    put(key, np.concatenate([items[i][key] for i in indices]))
+  return out
+
+
+# --------------------------------------------------------------------------------------------------
 # Batches.
 
 
@@ -160,14 +202,19 @@ def stack_flow(flow: np.ndarray, flow_stack: int) -> np.ndarray:
 
 def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str], *,
                     flow_stack: int = 1,
-                    features: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-  """The per-sequence arrays a model reads: modality inputs, `angle` (T,), `force` (T, 2).
+                    features: Mapping[str, np.ndarray] | None = None,
+                    geometry: bool = False) -> dict[str, np.ndarray]:
+  """The per-sequence arrays a model reads: modality inputs, `angle` (T,), `force` (T, 2), and with
+  `geometry` the shape moments (T, 6) (`cforce.preprocess.moments`).
 
   Images stay uint8 (normalised inside the jitted step); flow is stacked over `flow_stack` steps.
   With `features` ({modality: (T, F) float32}) the cached backbone features replace the images.
   """
   out = {'angle': np.asarray(example['angle'], np.float32),
          'force': np.asarray(example['force'], np.float32)}
+  if geometry:
+    from cforce.preprocess import moments  # pylint: disable=g-import-not-at-top
+    out['geometry'] = moments.shape_moments(example['shape'])
   for m in modalities:
     if features is not None:
       out[m] = np.asarray(features[m], np.float32)
@@ -200,6 +247,28 @@ def collate(items: Sequence[Mapping[str, np.ndarray]], batch_size: int,
     mask[b, :len(it['force'])] = True
   out['mask'] = mask
   return out
+
+
+def random_windows(length: int, *, seed: int, epoch: int, prepare=None):
+  """A per-sequence `prepare` for `iterate_batches` that cuts every sequence to `length` consecutive
+  frames at a random start (sequences not longer stay whole), after `prepare` when given.
+
+  Augmentation for few recordings: a recurrent network trained on a few dozen whole sequences learns
+  them by heart (their start, their length); windows make every epoch's inputs new sequences whose
+  force the network must read off the inputs. Starts are drawn from a generator seeded by
+  (seed, epoch), so an epoch's batches stay a pure function of (seed, epoch) — resuming is exact.
+  """
+  rng = np.random.default_rng([seed, epoch, 2])
+
+  def cut(item):
+    item = item if prepare is None else prepare(item)
+    t = len(item['force'])
+    if t <= length:
+      return item
+    s = int(rng.integers(0, t - length + 1))
+    return {k: v[s:s + length] for k, v in item.items()}
+
+  return cut
 
 
 def iterate_batches(items: Sequence[Mapping[str, np.ndarray]], batches: Sequence[Sequence[int]],

@@ -30,8 +30,25 @@ The fused rows list no head; §III-G puts "2048, 1024, and 2 neurons ... in all 
 Inputs and units:
   inputs['shape'] (B, T, S, S, 3) normalised images, or (B, T, F) features when frozen;
   inputs['flow']  (B, T, S, S, 2·flow_stack) or (B, T, F); inputs['angle'] (B, T) degrees.
-  The angle joins the shape features in radians (π/180 per degree), so the tip's ±90° range is ±1.57,
-  on the scale of the ReLU features rather than 50 times larger.
+  The angle joins the shape features in radians (π/180 per degree). With `model.use_geometry`,
+  inputs['geometry'] (B, T, 6), the shape image's moments (`cforce.preprocess.moments`), join them too:
+  the paper adds one hand-measured quantity (the tip angle) to the learned shape features; the
+  moments add the deflection of the whole distal section in the same way, which backbones without
+  pretrained weights do not extract (random-init ResNet features predict force no better than the
+  median even through a ridge model with history).
+
+Standardisation (the `stats` collection): the network z-scores what it is given and un-scores what it
+outputs with fixed statistics that are part of its variables, so a checkpoint carries them and nobody
+can evaluate or stream a run with other ones:
+  stats/angle_mean, angle_std    ()  of the tip angle in rad
+  stats/{modality}_mean, _std    (F,) of cached backbone features (frozen backbones only)
+  stats/geometry_mean, _std      (6,) of the shape moments (`model.use_geometry`)
+  stats/force_mean, force_std    (2,) N; the output is force_mean + force_std · Dense(2)(...)
+`init` sets them to the identity (mean 0, std 1); the trainer overwrites them with the training split's
+statistics (`cforce.data.pipeline.input_statistics`) when `model.standardize` is True. They matter: the
+tip angle moves by ~0.07 rad per 0.1 N and forces are ~0.05 N, while random-init backbone features can
+sit at ~1e4 with tiny frame-to-frame variation; unscaled, an Adam step of 1e-3 is either far too
+small or far too large for each of them.
   `model.flow_stack` (L, flow fields per frame; the flow backbone takes 2L channels) must equal the
   dataset's `flow_stack`.
 
@@ -108,6 +125,7 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.shape_dense = row.get('shape_dense', 2048)
   cfg.flow_dense = row.get('flow_dense', 1024)
   cfg.use_angle = 'shape' in row['modalities']
+  cfg.use_geometry = False  # the shape moments (cforce.preprocess.moments) beside the angle
   cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
   cfg.flow_layers = row.get('flow_layers', (256, 64))
   cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True))
@@ -115,6 +133,7 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
                                            gates_see_memory=True))
   cfg.head = row.get('head', (2048, 1024))
   cfg.dropout = 0.0
+  cfg.standardize = True  # inputs and targets z-scored with the training split's statistics
   return cfg
 
 
@@ -126,6 +145,7 @@ class StreamSpec:
   dense: int
   layers: tuple[int, ...]
   use_angle: bool
+  use_geometry: bool
   backbone_depth: int | None
   backbone_variant: str
   backbone_width: int
@@ -191,6 +211,9 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
   use_angle = bool(model_cfg.use_angle)
   _check(not use_angle or 'shape' in modalities, 'use_angle', 'the tip angle joins the shape stream, '
          f'which {modalities} lacks')
+  use_geometry = bool(model_cfg.get('use_geometry', False))
+  _check(not use_geometry or 'shape' in modalities, 'use_geometry', 'the shape moments join the shape '
+         f'stream, which {modalities} lacks')
   frozen = bool(model_cfg.backbone.frozen)
   streams = []
   for m in modalities:
@@ -199,13 +222,14 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
     _check(dense > 0, f'{m}_dense', f'must be positive, got {dense}')
     layers = _sizes(model_cfg[f'{m}_layers'], f'{m}_layers')
     if model_cfg.temporal == 'transformer':
-      d_model = dense + (use_angle and m == 'shape')
+      d_model = dense + (use_angle and m == 'shape') + 6 * (use_geometry and m == 'shape')
       heads = int(model_cfg.transformer.num_heads)
       _check(heads > 0 and d_model % heads == 0, 'transformer.num_heads',
              f"{heads} heads do not divide the {m} stream's model dimension {d_model}")
     else:
       _check(len(layers) > 0, f'{m}_layers', 'needs at least one recurrent layer')
     streams.append(StreamSpec(modality=m, dense=dense, layers=layers, use_angle=use_angle and m == 'shape',
+                              use_geometry=use_geometry and m == 'shape',
                               backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
                               backbone_width=net.width, in_channels=net.in_channels))
   tcfg, mcfg = model_cfg.transformer, model_cfg.mfn
@@ -240,12 +264,14 @@ class Estimator(nn.Module):
   mfn_dropout: float = 0.0
   mfn_gates_see_memory: bool = True
 
-  def _encode(self, spec: StreamSpec, x: Array, angle: Array | None, train: bool) -> Array:
-    """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+1])."""
+  def _encode(self, spec: StreamSpec, x: Array, angle: Array | None, geometry: Array | None,
+              train: bool) -> Array:
+    """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+1] [+6])."""
     if spec.backbone_depth is None:
       if x.ndim != 3:
         raise ConfigError(f"model.backbone.frozen: True takes cached features (B, T, F) as inputs['{spec.modality}'], "
                           f'got shape {x.shape}')
+      x = self._standardized(spec.modality, x)
     else:
       if x.ndim != 5:
         raise ConfigError(f"model.backbone.frozen: False takes images (B, T, H, W, C) as inputs['{spec.modality}'], "
@@ -257,8 +283,21 @@ class Estimator(nn.Module):
     x = nn.relu(nn.Dense(spec.dense, name=f'{spec.modality}_dense')(x))
     x = nn.Dropout(self.dropout, deterministic=not train)(x)
     if spec.use_angle:
-      x = jnp.concatenate([x, (angle * (math.pi / 180.0))[..., None].astype(x.dtype)], axis=-1)
+      a = self._standardized('angle', angle * (math.pi / 180.0), shape=())
+      x = jnp.concatenate([x, a[..., None].astype(x.dtype)], axis=-1)
+    if spec.use_geometry:
+      x = jnp.concatenate([x, self._standardized('geometry', geometry).astype(x.dtype)], axis=-1)
     return x
+
+  def _statistics(self, name: str, shape: tuple[int, ...]) -> tuple[Array, Array]:
+    """(mean, std) of `name` in the `stats` collection, the identity until the trainer sets them."""
+    mean = self.variable('stats', f'{name}_mean', lambda: jnp.zeros(shape, jnp.float32)).value
+    std = self.variable('stats', f'{name}_std', lambda: jnp.ones(shape, jnp.float32)).value
+    return mean, std
+
+  def _standardized(self, name: str, x: Array, shape: tuple[int, ...] | None = None) -> Array:
+    mean, std = self._statistics(name, x.shape[-1:] if shape is None else shape)
+    return (x - mean) / std
 
   def _temporal(self, spec: StreamSpec, x: Array, mask: Array, train: bool) -> Array:
     """(B, T, D) -> per-step output of the modality's temporal block."""
@@ -280,7 +319,10 @@ class Estimator(nn.Module):
     angle = inputs.get('angle')
     if any(s.use_angle for s in self.streams) and angle is None:
       raise ConfigError("model.use_angle: True needs inputs['angle']")
-    feats = [self._encode(s, inputs[s.modality], angle, train) for s in self.streams]
+    geometry = inputs.get('geometry')
+    if any(s.use_geometry for s in self.streams) and geometry is None:
+      raise ConfigError("model.use_geometry: True needs inputs['geometry']")
+    feats = [self._encode(s, inputs[s.modality], angle, geometry, train) for s in self.streams]
     if self.fusion == 'mfn':
       y, _ = mfn_lib.MFN(layers=tuple(s.layers for s in self.streams), d_attention=self.mfn_d_attention,
                          d_mem=self.mfn_d_mem, hidden=self.mfn_hidden, dropout=self.mfn_dropout,
@@ -290,7 +332,8 @@ class Estimator(nn.Module):
     for i, width in enumerate(self.head):
       y = nn.relu(nn.Dense(width, name=f'head_{i}')(y))
       y = nn.Dropout(self.dropout, deterministic=not train)(y)
-    force = nn.Dense(2, name='out')(y)
+    mean, std = self._statistics('force', (2,))
+    force = mean + std * nn.Dense(2, name='out')(y)
     return jnp.where(mask[..., None], force, 0.0)
 
 

@@ -1,0 +1,117 @@
+"""The two predictors every network is measured against, fitted on the training split only.
+
+A network that does not beat both has not learned to estimate force:
+
+  median  the training split's median force per axis, at every frame: what a network that ignores
+          its inputs converges to under an MAE loss.
+  ridge   a linear model on causal geometric features of the same inputs the networks get (the
+          tip angle and the moments of the extracted shape), with their history: the catheter's
+          deflection shows as the change of its shape relative to earlier in the sequence, so each
+          per-frame feature enters as its value, its differences to the previous 1–3 frames, to its
+          running maximum and minimum, and to the sequence's first frame. Fitted by scikit-learn's
+          `Ridge` after standardisation, the regularisation strength chosen by sequence-grouped
+          cross-validation on the training sequences (frames of one sequence never sit on both
+          sides of a fold).
+
+Per-frame geometric features (`geometric_features`): the shape image's area, centroid and second
+central moments (`cforce.preprocess.moments`) and the tip angle in radians.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from cforce.preprocess import moments
+
+GEOMETRIC_FEATURES = ('area', 'cx', 'cy', 'mu20', 'mu11', 'mu02', 'angle')
+HISTORY = ('value', 'd1', 'd2', 'd3', 'd_max', 'd_min', 'd_first')
+ALPHAS = tuple(float(a) for a in np.logspace(-3, 3, 13))
+
+
+def geometric_features(shape: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
+  """(T, 7) float64 per-frame geometry of one sequence: the shape moments of
+  `cforce.preprocess.moments.shape_moments` ((T, S, S, 3) uint8 images) and the tip angle
+  (`angle_deg` (T,) degrees) in rad."""
+  angle = np.deg2rad(np.asarray(angle_deg, np.float64))
+  return np.concatenate([moments.shape_moments(shape).astype(np.float64), angle[:, None]], axis=1)
+
+
+def causal_history(x: np.ndarray) -> np.ndarray:
+  """(T, F) per-frame features -> (T, 7F): each feature's value and its differences to the frame
+  1, 2 and 3 steps back (the first frame stands in before the start), to its running max and min,
+  and to the first frame. Frame t reads frames ≤ t only."""
+  x = np.asarray(x, np.float64)
+  cols = [x]
+  for lag in (1, 2, 3):
+    past = np.concatenate([np.repeat(x[:1], min(lag, len(x)), 0), x[:-lag]])[:len(x)]
+    cols.append(x - past)
+  cols.append(x - np.maximum.accumulate(x, axis=0))
+  cols.append(x - np.minimum.accumulate(x, axis=0))
+  cols.append(x - x[:1])
+  return np.concatenate(cols, axis=1)
+
+
+def sequence_design(example: Mapping[str, np.ndarray]) -> np.ndarray:
+  """The ridge model's (T, 49) design matrix of one prepared sequence (keys 'shape', 'angle')."""
+  return causal_history(geometric_features(example['shape'], example['angle']))
+
+
+class Baselines:
+  """The median and ridge baselines of one training split (see module doc).
+
+  Build with `Baselines.fit(train_examples)`; `predict(example)` gives both predictions of a sequence.
+  """
+
+  def __init__(self, median: np.ndarray, ridge):
+    self.median = median
+    self.ridge = ridge
+
+  @classmethod
+  def fit(cls, examples: Sequence[Mapping[str, np.ndarray]]) -> 'Baselines':
+    """Fits both baselines on `examples` (the training sequences: 'shape', 'angle', 'force')."""
+    # Imported here: scikit-learn loads in ~1 s, and only evaluation needs it.
+    from sklearn.linear_model import Ridge  # pylint: disable=g-import-not-at-top
+    from sklearn.model_selection import GridSearchCV, GroupKFold  # pylint: disable=g-import-not-at-top
+    from sklearn.pipeline import make_pipeline  # pylint: disable=g-import-not-at-top
+    from sklearn.preprocessing import StandardScaler  # pylint: disable=g-import-not-at-top
+
+    if not examples:
+      raise ValueError('no training sequences to fit the baselines on')
+    y = np.concatenate([np.asarray(e['force'], np.float64) for e in examples])
+    median = np.median(y, axis=0)
+    x = np.concatenate([sequence_design(e) for e in examples])
+    groups = np.concatenate([np.full(len(e['force']), i) for i, e in enumerate(examples)])
+    pipe = make_pipeline(StandardScaler(), Ridge())
+    folds = min(5, len(examples))
+    if folds >= 2:
+      search = GridSearchCV(pipe, {'ridge__alpha': ALPHAS}, cv=GroupKFold(folds),
+                            scoring='neg_mean_absolute_error')
+      search.fit(x, y, groups=groups)
+      ridge = search.best_estimator_
+    else:
+      ridge = pipe.set_params(ridge__alpha=1.0).fit(x, y)
+    return cls(median, ridge)
+
+  def predict(self, example: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """{'median': (T, 2), 'ridge': (T, 2)} float64 force, N, of one sequence."""
+    t = len(example['force']) if 'force' in example else len(example['angle'])
+    return {'median': np.broadcast_to(self.median, (t, 2)).copy(),
+            'ridge': self.ridge.predict(sequence_design(example))}
+
+  @property
+  def ridge_alpha(self) -> float:
+    return float(self.ridge.named_steps['ridge'].alpha)
+
+
+def summary(m: dict) -> str:
+  """Two lines of an evaluation's metrics (`cforce.evaluate`): the baselines' MAE on the same frames and
+  the network's MAE as a multiple of each."""
+  b, r = m['baselines'], m['ratio']
+  verdict = ('beats both baselines' if r['median'] < 1 and r['ridge'] < 1 else
+             'beats the median but not the ridge baseline' if r['median'] < 1 else
+             'does NOT beat the median baseline: it has not learned to estimate force')
+  return (f'  baselines on the same frames (fitted on the training split): median MAE {b["median"]["mae"]:.4f} N, '
+          f'ridge MAE {b["ridge"]["mae"]:.4f} N\n'
+          f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}')

@@ -1,0 +1,71 @@
+"""cforce.baselines and cforce.preprocess.moments: moments equal OpenCV's, history is causal, and the
+ridge baseline recovers a force that is linear in the geometry's history where the median cannot."""
+
+import cv2
+import numpy as np
+
+from cforce import baselines
+from cforce.preprocess import moments
+
+
+def _images(rng, t=5, s=24):
+  img = np.zeros((t, s, s, 3), np.uint8)
+  for k in range(t):
+    y0, x0 = rng.integers(2, s // 2, size=2)
+    img[k, y0:y0 + rng.integers(3, 10), x0:x0 + rng.integers(2, 12), rng.integers(0, 3)] = rng.integers(1, 255)
+    img[k, rng.integers(0, s), rng.integers(0, s), :] = 7  # a stray pixel, counted as catheter
+  return img
+
+
+def test_shape_moments_equal_opencv():
+  rng = np.random.default_rng(0)
+  img = _images(rng)
+  s = img.shape[1]
+  got = moments.shape_moments(img)
+  for k in range(len(img)):
+    m = cv2.moments((img[k].max(-1) > 0).astype(np.uint8), binaryImage=True)
+    want = [m['m00'] / s**2, m['m10'] / m['m00'] / s, m['m01'] / m['m00'] / s,
+            m['mu20'] / m['m00'] / s**2, m['mu11'] / m['m00'] / s**2, m['mu02'] / m['m00'] / s**2]
+    np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-7)
+  assert np.all(moments.shape_moments(np.zeros((2, 8, 8, 3), np.uint8)) == 0)
+
+
+def test_causal_history_reads_only_the_past():
+  rng = np.random.default_rng(1)
+  x = rng.normal(size=(12, 3))
+  h = baselines.causal_history(x)
+  assert h.shape == (12, 21)
+  y = x.copy()
+  y[7:] += 100.0  # change the future of frame 6
+  np.testing.assert_array_equal(baselines.causal_history(y)[:7], h[:7])
+  np.testing.assert_allclose(h[5, 3:6], x[5] - x[4])        # d1
+  np.testing.assert_allclose(h[5, 18:21], x[5] - x[0])      # d_first
+  np.testing.assert_allclose(h[5, 12:15], x[5] - x[:6].max(0))  # d_max
+
+
+def test_ridge_recovers_a_force_of_the_deflection():
+  """Force = k · (centroid x now − at the first frame): the ridge baseline finds it on held-out
+  sequences, the median does not."""
+  rng = np.random.default_rng(2)
+
+  def sequence():
+    t, s = 20, 32
+    img = np.zeros((t, s, s, 3), np.uint8)
+    x0 = rng.integers(4, 10)
+    shift = np.cumsum(rng.integers(-1, 2, size=t)).clip(-3, 12)
+    for k in range(t):
+      img[k, 10:20, x0 + 3 + shift[k]:x0 + 8 + shift[k]] = 200
+    cx = moments.shape_moments(img)[:, 1]
+    fx = 2.0 * (cx - cx[0])
+    return {'shape': img, 'angle': np.zeros(t, np.float32),
+            'force': np.stack([fx, -0.5 * fx], 1).astype(np.float32)}
+
+  train = [sequence() for _ in range(12)]
+  test = [sequence() for _ in range(4)]
+  fitted = baselines.Baselines.fit(train)
+  y = np.concatenate([e['force'] for e in test])
+  ridge = np.concatenate([fitted.predict(e)['ridge'] for e in test])
+  median = np.concatenate([fitted.predict(e)['median'] for e in test])
+  np.testing.assert_allclose(fitted.median, np.median(np.concatenate([e['force'] for e in train]), 0))
+  mae_ridge, mae_median = np.abs(ridge - y).mean(), np.abs(median - y).mean()
+  assert mae_ridge < 0.1 * mae_median
