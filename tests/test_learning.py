@@ -1,0 +1,52 @@
+"""Networks learn: on a small simulated dataset the real trainer fits the training sequences far below
+the median predictor, so a network that learns nothing cannot land silently.
+
+The held-out check (test MAE against the median and ridge baselines on unseen sequences and a seed the
+configs were not tuned on) takes minutes and lives in tools/check_learning.py.
+"""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+import tinydata
+from cforce import prepare
+from cforce import train
+from cforce.data import sim
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'experiments'))
+import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+
+@pytest.fixture(scope='module')
+def simulated(tmp_path_factory):
+  tinydata.use_compilation_cache()
+  root = tmp_path_factory.mktemp('learn')
+  sim.simulate_dataset(root / 'raw', 6, seed=3, preset='small', progress=False)
+  return prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,
+                         progress=False)
+
+
+def test_small_network_fits_simulated_sequences_far_below_the_median(simulated, tmp_path):
+  c = tiny.get_config('lstm_shape')
+  c.data.dir = str(simulated)
+  c.data.pad_multiple = 40
+  c.data.val_fraction = 0.0
+  c.model.use_geometry = True
+  c.model.shape_layers = (16,)
+  c.optim.schedule, c.optim.learning_rate, c.optim.warmup_steps = 'warmup_cosine', 1e-2, 20
+  c.train.steps, c.train.batch_size, c.train.eval_every = 300, 4, 50
+  c.train.evaluate = False
+  config = train.resolve_config(c)
+  train.train(config, tmp_path / 'run')
+  log = [json.loads(l) for l in (tmp_path / 'run' / 'metrics.jsonl').read_text().splitlines()]
+  data = train.load_data(config)
+  force = np.concatenate([data.examples[i]['force'] for i in data.split.train])
+  median_mae = float(np.abs(force - np.median(force, 0)).mean())
+  assert log[-1]['step'] >= 300
+  assert log[-1]['train_mae'] < 0.3 * median_mae, (log[-1]['train_mae'], median_mae)
+  assert log[-1]['train_mae'] < log[0]['train_mae']  # a learning curve, not a lucky init

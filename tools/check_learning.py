@@ -1,0 +1,77 @@
+"""Does a network learn? Cross-validated test MAE beside the median and ridge baselines, on a fresh
+simulated dataset.
+
+  python tools/check_learning.py --config experiments/demo.py --seed 21 [--num-sequences 32]
+      [--folds 4] [--workdir runs/check] [--config.FIELD=VALUE ...]
+
+Simulates `--num-sequences` sequences of the config's preset at `--seed` (use seeds the config was not
+tuned on), prepares them with the config's data settings, trains every fold of sequence-grouped k-fold
+CV and prints, per fold and as mean ± std, the network's test MAE, the median and ridge baselines' on
+the same frames, and the ratios. Exits 1 when the network does not beat the median on average.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+
+import numpy as np
+
+from cforce import train
+from cforce.errors import ConfigError, cli_main
+
+
+def _pop(argv: list[str], flag: str, default: str) -> str:
+  for i, a in enumerate(argv):
+    if a == flag and i + 1 < len(argv):
+      value = argv[i + 1]
+      del argv[i:i + 2]
+      return value
+    if a.startswith(flag + '='):
+      del argv[i]
+      return a.split('=', 1)[1]
+  return default
+
+
+@cli_main
+def main(argv: list[str] | None = None) -> int:
+  argv = list(sys.argv if argv is None else argv)
+  seed = int(_pop(argv, '--seed', '21'))
+  num = int(_pop(argv, '--num-sequences', '0'))
+  folds = int(_pop(argv, '--folds', '4'))
+  workdir = pathlib.Path(_pop(argv, '--workdir', f'runs/check-seed{seed}'))
+  fv, holder = train._define_flags(argv)  # pylint: disable=protected-access
+  config = train.parse_config_flags(argv, fv, holder)
+  d = config.data
+  d.sim_seed = seed
+  if num:
+    d.sim_num_sequences = num
+  tag = f'{d.sim_preset}-seed{seed}-n{d.sim_num_sequences or "default"}'
+  d.raw_dir = os.path.join('data', 'raw', f'check-{tag}')
+  d.dir = os.path.join('data', 'prepared', f'check-{tag}-s{d.image_size}')
+  d.features_dir = ''
+  d.split, d.num_folds = 'kfold', folds
+  if folds < 2:
+    raise ConfigError('--folds: needs at least 2')
+  train.enable_compilation_cache()
+  summary = train.train_folds(config, workdir)
+  rows = summary['folds']
+  print(f'\n{config.model.name} on {tag}, {folds}-fold CV (test MAE, N):')
+  print('| fold | network | median | ridge | network / median | network / ridge |')
+  print('|---|---|---|---|---|---|')
+  for r in rows:
+    print(f'| {r["fold"]} | {r["mae"]:.4f} | {r["median_mae"]:.4f} | {r["ridge_mae"]:.4f} | '
+          f'{r["mae"] / r["median_mae"]:.2f} | {r["mae"] / r["ridge_mae"]:.2f} |')
+  net, med, ridge = (np.mean([r[k] for r in rows]) for k in ('mae', 'median_mae', 'ridge_mae'))
+  print(f'| mean | {net:.4f} ± {summary["mae"]["std"]:.4f} | {med:.4f} | {ridge:.4f} | '
+        f'{net / med:.2f} | {net / ridge:.2f} |')
+  (workdir / 'check.json').write_text(json.dumps(
+      {'seed': seed, 'folds': rows, 'network_mae': net, 'median_mae': med, 'ridge_mae': ridge,
+       'ratio_median': net / med, 'ratio_ridge': net / ridge}, indent=2) + '\n')
+  return 0 if net < med else 1
+
+
+if __name__ == '__main__':
+  sys.exit(main())
