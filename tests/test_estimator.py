@@ -77,6 +77,8 @@ def _variables(net, inputs, seed):
       value = 1.0 + 0.1 * rng.normal(size=leaf.shape)
     elif key == 'var':
       value = 1.0 + 0.1 * np.abs(rng.normal(size=leaf.shape))
+    elif key.endswith('_std'):  # standardisation statistics: positive scales
+      value = 0.5 + 0.5 * np.abs(rng.normal(size=leaf.shape))
     else:
       value = 0.1 * rng.normal(size=leaf.shape)
     return value.astype(np.float32)
@@ -188,7 +190,13 @@ def test_image_path_gradients_and_frozen_equivalence():
     x = images[m].reshape((B * T,) + images[m].shape[2:])
     features[m] = _jit(bb.apply)(bb_vars, x).reshape(B, T, -1)
   frozen_params = {k: v for k, v in variables['params'].items() if not k.endswith('_backbone')}
-  frozen_force = _jit(estimator.build(frozen_cfg).apply)({'params': frozen_params}, features, MASK)
+  # The same angle and force statistics; the cached features pass unscaled (identity statistics).
+  frozen_stats = dict(variables['stats'])
+  for m in ('shape', 'flow'):
+    dim = features[m].shape[-1]
+    frozen_stats.update({f'{m}_mean': np.zeros(dim, np.float32), f'{m}_std': np.ones(dim, np.float32)})
+  frozen_force = _jit(estimator.build(frozen_cfg).apply)({'params': frozen_params, 'stats': frozen_stats},
+                                                         features, MASK)
   np.testing.assert_allclose(frozen_force, force, rtol=1e-4, atol=1e-5)
 
 
