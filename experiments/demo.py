@@ -14,6 +14,9 @@ What differs from Table III, and why (measured on 48 simulated sequences, 4-fold
     backbone features carry no usable geometry (a ridge model on them is no better than the median);
   * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, instead of
     40 epochs (120 steps) at a constant rate: that many steps is what it takes to fit.
+It fits its training sequences far below the median baseline, but on held-out sequences of unseen
+simulator seeds it still only ties the median (tools/check_learning.py; the ridge baseline is ~2x
+better): a few dozen sequences are too few for it to generalise. The evaluation's baseline lines say so.
 """
 
 from cforce import configs
