@@ -173,9 +173,10 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   keys = tuple(config.model.modalities) if config.model.backbone.frozen else ()
   if config.model.get('use_geometry', False):
     keys += ('geometry',)
-  items = data.items if data.prepare is None else [
-      {k: v for k, v in data.prepare(data.items[i]).items() if k in ('angle', 'force', 'geometry')}
-      if i in set(data.split.train) else None for i in range(len(data.items))]
+  items = data.items
+  if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
+    geometry = bool(config.model.get('use_geometry', False))
+    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry) for i in data.split.train}
   return pipeline.input_statistics(items, data.split.train, keys)
 
 
