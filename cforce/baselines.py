@@ -5,10 +5,9 @@ A network that does not beat both has not learned to estimate force:
   median  the training split's median force per axis, at every frame: what a network that ignores
           its inputs converges to under an MAE loss.
   ridge   a linear model on causal geometric features of the same inputs the networks get (the
-          tip angle and the moments of the extracted shape), with their history: the catheter's
-          deflection shows as the change of its shape relative to earlier in the sequence, so each
-          per-frame feature enters as its value, its differences to the previous 1–3 frames, to its
-          running maximum and minimum, and to the sequence's first frame. Fitted by scikit-learn's
+          tip angle and the moments of the extracted shape), with their causal history
+          (`cforce.preprocess.history`: each value, its differences to the previous 1–3 frames, to
+          its running maximum and minimum, and to the sequence's first frame). Fitted by scikit-learn's
           `Ridge` after standardisation, the regularisation strength chosen by sequence-grouped
           cross-validation on the training sequences (frames of one sequence never sit on both
           sides of a fold).
@@ -23,10 +22,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from cforce.preprocess import moments
+from cforce.preprocess import history, moments
 
 GEOMETRIC_FEATURES = ('area', 'cx', 'cy', 'mu20', 'mu11', 'mu02', 'angle')
-HISTORY = ('value', 'd1', 'd2', 'd3', 'd_max', 'd_min', 'd_first')
 ALPHAS = tuple(float(a) for a in np.logspace(-3, 3, 13))
 
 
@@ -38,24 +36,9 @@ def geometric_features(shape: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
   return np.concatenate([moments.shape_moments(shape).astype(np.float64), angle[:, None]], axis=1)
 
 
-def causal_history(x: np.ndarray) -> np.ndarray:
-  """(T, F) per-frame features -> (T, 7F): each feature's value and its differences to the frame
-  1, 2 and 3 steps back (the first frame stands in before the start), to its running max and min,
-  and to the first frame. Frame t reads frames ≤ t only."""
-  x = np.asarray(x, np.float64)
-  cols = [x]
-  for lag in (1, 2, 3):
-    past = np.concatenate([np.repeat(x[:1], min(lag, len(x)), 0), x[:-lag]])[:len(x)]
-    cols.append(x - past)
-  cols.append(x - np.maximum.accumulate(x, axis=0))
-  cols.append(x - np.minimum.accumulate(x, axis=0))
-  cols.append(x - x[:1])
-  return np.concatenate(cols, axis=1)
-
-
 def sequence_design(example: Mapping[str, np.ndarray]) -> np.ndarray:
   """The ridge model's (T, 49) design matrix of one prepared sequence (keys 'shape', 'angle')."""
-  return causal_history(geometric_features(example['shape'], example['angle']))
+  return history.causal_history(geometric_features(example['shape'], example['angle']))
 
 
 class Baselines:
@@ -109,9 +92,14 @@ def summary(m: dict) -> str:
   """Two lines of an evaluation's metrics (`cforce.evaluate`): the baselines' MAE on the same frames and
   the network's MAE as a multiple of each."""
   b, r = m['baselines'], m['ratio']
-  verdict = ('beats both baselines' if r['median'] < 1 and r['ridge'] < 1 else
-             'beats the median but not the ridge baseline' if r['median'] < 1 else
-             'does NOT beat the median baseline: it has not learned to estimate force')
+  if r['median'] >= 1:
+    verdict = 'does NOT beat the median baseline: it has not learned to estimate force'
+  elif r['ridge'] < 0.95:
+    verdict = 'beats both baselines'
+  elif r['ridge'] <= 1.05:
+    verdict = 'beats the median, on a par with the ridge baseline'
+  else:
+    verdict = 'beats the median but not the ridge baseline'
   return (f'  baselines on the same frames (fitted on the training split): median MAE {b["median"]["mae"]:.4f} N, '
           f'ridge MAE {b["ridge"]["mae"]:.4f} N\n'
           f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}')

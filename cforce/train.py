@@ -167,17 +167,23 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
 
 def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   """The estimator's `stats` collection from the training split (None when model.standardize is off):
-  tip angle and force always, cached features of a frozen backbone per modality."""
+  tip angle and force always, cached features of a frozen backbone per modality, the shape moments
+  (model.use_geometry) and their history (model.geometry_history). `init_state` keeps the ones the
+  model reads."""
   if not config.model.get('standardize', False):
     return None
-  keys = tuple(config.model.modalities) if config.model.backbone.frozen else ()
-  if config.model.get('use_geometry', False):
+  model_cfg = config.model
+  keys = tuple(model_cfg.modalities) if model_cfg.backbone.frozen else ()
+  geometry = bool(model_cfg.get('use_geometry', False))
+  if geometry:
     keys += ('geometry',)
+  history_of = ()
+  if model_cfg.get('geometry_history', False):
+    history_of = ('geometry',) * geometry + ('angle',) * bool(model_cfg.use_angle)
   items = data.items
   if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
-    geometry = bool(config.model.get('use_geometry', False))
     items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry) for i in data.split.train}
-  return pipeline.input_statistics(items, data.split.train, keys)
+  return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
 
 
 def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None):
@@ -259,7 +265,8 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
 
   {'params', 'opt_state', 'step', 'epoch', 'epoch_logged', 'best_val', 'bad_epochs', 'stopped', 'rng'} plus
   'model_state': the estimator's `stats` collection (`stats`, e.g. from `data_statistics`, replacing
-  its identity initialisation) and BatchNorm statistics when the model has any.
+  its identity initialisation; entries the model does not read, such as the tip angle's for a
+  flow-only network, are left out) and BatchNorm statistics when the model has any.
   """
   key = jax.random.PRNGKey(config.seed)
   k_params, k_dropout = jax.random.split(jax.random.fold_in(key, 0))
@@ -269,7 +276,8 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
   variables = dict(variables)
   params = variables.pop('params')
   if stats is not None:
-    ckpt_lib.check_same_tree(dict(stats), variables['stats'], 'input statistics')
+    stats = {k: v for k, v in stats.items() if k in variables.get('stats', {})}
+    ckpt_lib.check_same_tree(stats, variables.get('stats', {}), 'input statistics')
     variables['stats'] = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
   if not config.model.backbone.frozen:
     params, variables = load_backbone_weights(config, params, variables)

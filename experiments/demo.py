@@ -8,15 +8,20 @@ weights to download), trains a scaled-down lstm_mfn and evaluates the best check
 + 2 shortest sequences (runs/demo/eval/), beside the median and ridge baselines.
 
 What differs from Table III, and why (measured on 48 simulated sequences, 4-fold CV; see README):
-  * every layer scaled down, weight decay and dropout: a few dozen sequences are all the demo has, and
-    the paper's sizes learn them by heart;
   * the shape moments join the tip angle in the shape stream (model.use_geometry): random-init
     backbone features carry no usable geometry (a ridge model on them is no better than the median);
+  * angle and moments enter with their causal history (model.geometry_history: differences to the
+    previous frames, the running extremes and the first frame) and reach the output through a linear
+    path too (model.geometry_skip): the force shows as the deflection relative to the unloaded shape
+    earlier in the sequence, and from a few dozen sequences the LSTMs memorise the sequences instead
+    of learning that difference (CV test MAE 0.0290 N without, 0.0144 with history, 0.0122 with both;
+    median 0.0344, ridge 0.0121);
+  * every layer scaled down, weight decay and dropout: the paper's sizes learn a few dozen sequences
+    by heart;
   * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, instead of
     40 epochs (120 steps) at a constant rate: that many steps is what it takes to fit.
-It fits its training sequences far below the median baseline, but on held-out sequences of unseen
-simulator seeds it still only ties the median (tools/check_learning.py; the ridge baseline is ~2x
-better): a few dozen sequences are too few for it to generalise. The evaluation's baseline lines say so.
+On simulator seeds it was not tuned on (tools/check_learning.py, 32 sequences, 4-fold CV) it reaches
+0.38× and 0.44× the median baseline's test MAE and 0.88× and 1.00× the ridge baseline's (seeds 21, 22).
 """
 
 from cforce import configs
@@ -37,6 +42,8 @@ def get_config():
   c.model.backbone.depth = 18
   c.model.backbone.width = 16
   c.model.use_geometry = True
+  c.model.geometry_history = True
+  c.model.geometry_skip = True
   c.model.shape_dense = 32
   c.model.flow_dense = 16
   c.model.shape_layers = (32, 16)

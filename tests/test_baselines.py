@@ -1,5 +1,5 @@
-"""cforce.baselines and cforce.preprocess.moments: moments equal OpenCV's, history is causal, and the
-ridge baseline recovers a force that is linear in the geometry's history where the median cannot."""
+"""cforce.baselines and cforce.preprocess.moments: moments equal OpenCV's, and the ridge baseline
+recovers a force that is linear in the geometry's history where the median cannot."""
 
 import cv2
 import numpy as np
@@ -28,19 +28,6 @@ def test_shape_moments_equal_opencv():
             m['mu20'] / m['m00'] / s**2, m['mu11'] / m['m00'] / s**2, m['mu02'] / m['m00'] / s**2]
     np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-7)
   assert np.all(moments.shape_moments(np.zeros((2, 8, 8, 3), np.uint8)) == 0)
-
-
-def test_causal_history_reads_only_the_past():
-  rng = np.random.default_rng(1)
-  x = rng.normal(size=(12, 3))
-  h = baselines.causal_history(x)
-  assert h.shape == (12, 21)
-  y = x.copy()
-  y[7:] += 100.0  # change the future of frame 6
-  np.testing.assert_array_equal(baselines.causal_history(y)[:7], h[:7])
-  np.testing.assert_allclose(h[5, 3:6], x[5] - x[4])        # d1
-  np.testing.assert_allclose(h[5, 18:21], x[5] - x[0])      # d_first
-  np.testing.assert_allclose(h[5, 12:15], x[5] - x[:6].max(0))  # d_max
 
 
 def test_ridge_recovers_a_force_of_the_deflection():

@@ -268,3 +268,40 @@ def test_config_errors():
   net = estimator.build(cfg)
   with pytest.raises(ConfigError, match='frozen'):
     jax.eval_shape(net.init, jax.random.key(0), _inputs(cfg, frozen=False), MASK)
+
+
+@pytest.mark.parametrize('name', ['lstm_mfn', 'transformer_shape'])
+def test_geometry_history_and_skip(name):
+  """With model.geometry_history the moments and angle enter as their causal history (7× as many
+  inputs, one `history` statistics entry), with model.geometry_skip they also reach the output through
+  a linear path; the output stays causal and every parameter gets a gradient."""
+  cfg = _tiny_config(name, frozen=True)
+  cfg.use_geometry = cfg.geometry_history = cfg.geometry_skip = True
+  if name == 'transformer_shape':
+    cfg.shape_dense = 7  # d_model = 7 + 7 · 7 = 56, divisible by the 2 heads below
+    cfg.transformer.num_heads = 2
+  net = estimator.build(cfg)
+  rng = np.random.default_rng(3)
+  inputs = {**_inputs(cfg, frozen=True), 'geometry': rng.normal(size=(B, T, 6)).astype(np.float32)}
+  variables = _variables(net, inputs, seed=2)
+  assert set(variables['stats']) >= {'history_mean', 'history_std'}
+  assert not {'angle_mean', 'geometry_mean'} & set(variables['stats'])
+  assert variables['stats']['history_mean'].shape == (49,)
+  assert variables['params']['geometry_skip']['kernel'].shape[0] == 49
+  step = _loss_and_grad(net, variables)
+  (_, force), grads = step(variables['params'], inputs)
+  _assert_all_gradients_nonzero(grads)
+  later = {k: v.copy() for k, v in inputs.items()}
+  later['geometry'][:, 2:] += 5.0
+  later['angle'][:, 2:] += 30.0
+  (_, force_later), _ = step(variables['params'], later)
+  np.testing.assert_allclose(np.asarray(force_later)[:, :2], np.asarray(force)[:, :2], atol=1e-5)
+  assert np.abs(np.asarray(force_later) - np.asarray(force))[:, 2:][MASK[:, 2:]].max() > 1e-4
+
+
+def test_geometry_options_need_geometric_inputs():
+  for field in ('geometry_history', 'geometry_skip'):
+    cfg = estimator.default_model_config('lstm_flow')
+    cfg[field] = True
+    with pytest.raises(ConfigError, match=f'model.{field}'):
+      estimator.build(cfg)

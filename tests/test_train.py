@@ -18,6 +18,7 @@ import pytest
 import tinydata
 from cforce import checkpoint
 from cforce import train
+from cforce.preprocess import history, moments
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'experiments'))
@@ -225,6 +226,35 @@ def test_statistics_live_in_the_checkpointed_variables(data_dir):
   np.testing.assert_allclose(pred[m], stats['force_mean'] + stats['force_std'] * raw[m], rtol=1e-5, atol=1e-7)
   config.model.standardize = False
   assert train.data_statistics(data, config) is None
+
+
+def test_statistics_of_a_flow_only_network_and_of_geometry_history(data_dir):
+  """A network reads only its own statistics: a flow-only network no tip angle's; with
+  model.geometry_history the moments and angle enter as their causal history's statistics."""
+  config = train.resolve_config(_config(data_dir, network='lstm_flow'))
+  data = train.load_data(config)
+  model, tx = train.build_model(config), train.make_optimizer(config, 100)
+  batch = next(train.batches_of(data, data.split.train[:2], config)[1])
+  state = train.init_state(config, model, tx, batch, train.data_statistics(data, config))
+  assert set(state['model_state']['stats']) == {'force_mean', 'force_std', 'flow_mean', 'flow_std'}
+
+  config = train.resolve_config(_config(data_dir))
+  config.model.use_geometry = config.model.geometry_history = config.model.geometry_skip = True
+  data = train.load_data(config)
+  stats = train.data_statistics(data, config)
+  model = train.build_model(config)
+  batch = next(train.batches_of(data, data.split.train[:2], config)[1])
+  state = train.init_state(config, model, tx, batch, stats)
+  kept = state['model_state']['stats']
+  assert set(kept) == {'force_mean', 'force_std', 'shape_mean', 'shape_std', 'history_mean', 'history_std'}
+  assert kept['history_mean'].shape == (49,)
+  want = np.concatenate([history.causal_history(np.concatenate(
+      [moments.shape_moments(data.examples[i]['shape']), np.deg2rad(data.examples[i]['angle'])[:, None]], 1))
+      for i in data.split.train])
+  np.testing.assert_allclose(kept['history_mean'], want.mean(0), rtol=1e-4, atol=1e-6)
+  assert 'geometry_skip' in state['params']
+  pred = np.asarray(jax.jit(train.make_predict(model, config))(train.variables_of(state), batch))
+  assert np.all(np.isfinite(pred))
 
 
 def test_warmup_cosine_schedule():

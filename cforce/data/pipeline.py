@@ -132,17 +132,22 @@ def _mean_std(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def input_statistics(items: Sequence[Mapping[str, np.ndarray]], indices: Sequence[int],
-                     feature_keys: Sequence[str] = ()) -> dict[str, np.ndarray]:
+                     feature_keys: Sequence[str] = (), *,
+                     history_of: Sequence[str] = ()) -> dict[str, np.ndarray]:
   """Mean and std of a network's inputs and targets over the frames of the sequences `indices`.
 
   Args:
     items: per-sequence inputs (`sequence_inputs`): 'angle' (T,) degrees, 'force' (T, 2) N, and
       (T, F) cached features or shape moments under each of `feature_keys`.
     indices: the training sequences; no other sequence's frames enter.
+    history_of: keys of per-frame signals ('geometry', 'angle' in rad) whose causal history
+      (`cforce.preprocess.history`, per sequence, the signals concatenated in this order) the
+      network reads (`model.geometry_history`).
 
   Returns:
     The `stats` collection of `cforce.models.estimator.Estimator`, float32: angle_mean/_std () in rad,
-    force_mean/_std (2,) N, {key}_mean/_std (F,) for each feature key.
+    force_mean/_std (2,) N, {key}_mean/_std (F,) for each feature key, and with `history_of`
+    history_mean/_std (7G,), G the signals' total width.
   """
   if not indices:
     raise ValueError('no training sequences to take statistics from')
@@ -158,6 +163,15 @@ def input_statistics(items: Sequence[Mapping[str, np.ndarray]], indices: Sequenc
   put('force', np.concatenate([items[i]['force'] for i in indices]))
   for key in feature_keys:
     put(key, np.concatenate([items[i][key] for i in indices]))
+  if history_of:
+    from cforce.preprocess import history  # pylint: disable=g-import-not-at-top
+
+    def signals(item):
+      cols = [np.deg2rad(np.asarray(item['angle'], np.float64))[:, None] if k == 'angle'
+              else np.asarray(item[k], np.float64) for k in history_of]
+      return np.concatenate(cols, axis=1)
+
+    put('history', np.concatenate([history.causal_history(signals(items[i])) for i in indices]))
   return out
 
 

@@ -36,6 +36,14 @@ Inputs and units:
   moments add the deflection of the whole distal section in the same way, which backbones without
   pretrained weights do not extract (random-init ResNet features predict force no better than the
   median even through a ridge model with history).
+  With `model.geometry_history` these geometric signals (moments, then angle) enter with their causal
+  history instead (`cforce.preprocess.history`: differences to the previous 1–3 frames, to the running
+  max and min, and to the sequence's first frame), 7× as many inputs: the force shows as the
+  deflection relative to the unloaded shape earlier in the sequence, and a recurrent network fitted on
+  a few dozen sequences memorises them instead of learning that difference by itself. History is
+  causal, so it needs whole sequences from their first frame (not `train.window`).
+  With `model.geometry_skip` a linear path from the (standardised) geometric inputs joins the output
+  Dense(2) — a wide-and-deep head, so the network starts from what a linear model of them explains.
 
 Standardisation (the `stats` collection): the network z-scores what it is given and un-scores what it
 outputs with fixed statistics that are part of its variables, so a checkpoint carries them and nobody
@@ -43,6 +51,8 @@ can evaluate or stream a run with other ones:
   stats/angle_mean, angle_std    ()  of the tip angle in rad
   stats/{modality}_mean, _std    (F,) of cached backbone features (frozen backbones only)
   stats/geometry_mean, _std      (6,) of the shape moments (`model.use_geometry`)
+  stats/history_mean, _std       (7G,) of the geometric inputs' history instead of the two above
+                                 (`model.geometry_history`; G = 6·use_geometry + use_angle)
   stats/force_mean, force_std    (2,) N; the output is force_mean + force_std · Dense(2)(...)
 `init` sets them to the identity (mean 0, std 1); the trainer overwrites them with the training split's
 statistics (`cforce.data.pipeline.input_statistics`) when `model.standardize` is True. They matter: the
@@ -58,7 +68,8 @@ batches of a few sequences, whose padded frames would otherwise enter the batch 
 training uses batch statistics and `apply` must be given `mutable=['batch_stats']`.
 
 Parameter names: `{modality}_backbone` (a `cforce.models.resnet.ResNet` tree, so converted weights slot
-in as they are), `{modality}_dense`, `{modality}_{lstm|gru|transformer}` or `mfn`, `head_{i}`, `out`.
+in as they are), `{modality}_dense`, `{modality}_{lstm|gru|transformer}` or `mfn`, `head_{i}`, `out`,
+`geometry_skip`.
 """
 
 from __future__ import annotations
@@ -78,6 +89,7 @@ from cforce.models import mfn as mfn_lib
 from cforce.models import recurrent
 from cforce.models import resnet
 from cforce.models import transformer as transformer_lib
+from cforce.preprocess import history
 
 Array = jax.Array
 
@@ -126,6 +138,8 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.flow_dense = row.get('flow_dense', 1024)
   cfg.use_angle = 'shape' in row['modalities']
   cfg.use_geometry = False  # the shape moments (cforce.preprocess.moments) beside the angle
+  cfg.geometry_history = False  # angle and moments with their causal history (cforce.preprocess.history)
+  cfg.geometry_skip = False  # a linear path from the geometric inputs to the output
   cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
   cfg.flow_layers = row.get('flow_layers', (256, 64))
   cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True))
@@ -214,6 +228,11 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
   use_geometry = bool(model_cfg.get('use_geometry', False))
   _check(not use_geometry or 'shape' in modalities, 'use_geometry', 'the shape moments join the shape '
          f'stream, which {modalities} lacks')
+  geometry_history = bool(model_cfg.get('geometry_history', False))
+  geometry_skip = bool(model_cfg.get('geometry_skip', False))
+  for field, on in (('geometry_history', geometry_history), ('geometry_skip', geometry_skip)):
+    _check(not on or use_angle or use_geometry, field, 'needs geometric inputs (use_angle or use_geometry)')
+  n_geometric = (int(use_angle) + 6 * int(use_geometry)) * (len(history.NAMES) if geometry_history else 1)
   frozen = bool(model_cfg.backbone.frozen)
   streams = []
   for m in modalities:
@@ -222,7 +241,7 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
     _check(dense > 0, f'{m}_dense', f'must be positive, got {dense}')
     layers = _sizes(model_cfg[f'{m}_layers'], f'{m}_layers')
     if model_cfg.temporal == 'transformer':
-      d_model = dense + (use_angle and m == 'shape') + 6 * (use_geometry and m == 'shape')
+      d_model = dense + n_geometric * (m == 'shape')
       heads = int(model_cfg.transformer.num_heads)
       _check(heads > 0 and d_model % heads == 0, 'transformer.num_heads',
              f"{heads} heads do not divide the {m} stream's model dimension {d_model}")
@@ -241,7 +260,8 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
       transformer_mlp_dim=int(tcfg.mlp_dim), transformer_dropout=float(tcfg.dropout),
       transformer_causal=bool(tcfg.causal), mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
       mfn_hidden=int(mcfg.hidden), mfn_dropout=float(mcfg.dropout),
-      mfn_gates_see_memory=bool(mcfg.gates_see_memory))
+      mfn_gates_see_memory=bool(mcfg.gates_see_memory), geometry_history=geometry_history,
+      geometry_skip=geometry_skip)
 
 
 class Estimator(nn.Module):
@@ -263,10 +283,30 @@ class Estimator(nn.Module):
   mfn_hidden: int = 32
   mfn_dropout: float = 0.0
   mfn_gates_see_memory: bool = True
+  geometry_history: bool = False
+  geometry_skip: bool = False
 
-  def _encode(self, spec: StreamSpec, x: Array, angle: Array | None, geometry: Array | None,
-              train: bool) -> Array:
-    """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+1] [+6])."""
+  def _geometric(self, spec: StreamSpec, angle: Array | None, geometry: Array | None) -> Array | None:
+    """The stream's standardised geometric inputs (B, T, G): tip angle (rad) and shape moments, or
+    their causal history (`geometry_history`); None for a stream without them."""
+    if not (spec.use_angle or spec.use_geometry):
+      return None
+    if not self.geometry_history:
+      parts = []
+      if spec.use_angle:
+        parts.append(self._standardized('angle', angle * (math.pi / 180.0), shape=())[..., None])
+      if spec.use_geometry:
+        parts.append(self._standardized('geometry', geometry))
+      return jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
+    signals = []  # the order of cforce.baselines.geometric_features: moments, then angle
+    if spec.use_geometry:
+      signals.append(geometry.astype(jnp.float32))
+    if spec.use_angle:
+      signals.append((angle * (math.pi / 180.0)).astype(jnp.float32)[..., None])
+    return self._standardized('history', history.causal_history(jnp.concatenate(signals, axis=-1), jnp))
+
+  def _encode(self, spec: StreamSpec, x: Array, geometric: Array | None, train: bool) -> Array:
+    """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+ G])."""
     if spec.backbone_depth is None:
       if x.ndim != 3:
         raise ConfigError(f"model.backbone.frozen: True takes cached features (B, T, F) as inputs['{spec.modality}'], "
@@ -282,11 +322,8 @@ class Estimator(nn.Module):
       x = net(x.reshape((b * t,) + x.shape[2:]), train=train and self.train_batch_norm).reshape(b, t, -1)
     x = nn.relu(nn.Dense(spec.dense, name=f'{spec.modality}_dense')(x))
     x = nn.Dropout(self.dropout, deterministic=not train)(x)
-    if spec.use_angle:
-      a = self._standardized('angle', angle * (math.pi / 180.0), shape=())
-      x = jnp.concatenate([x, a[..., None].astype(x.dtype)], axis=-1)
-    if spec.use_geometry:
-      x = jnp.concatenate([x, self._standardized('geometry', geometry).astype(x.dtype)], axis=-1)
+    if geometric is not None:
+      x = jnp.concatenate([x, geometric.astype(x.dtype)], axis=-1)
     return x
 
   def _statistics(self, name: str, shape: tuple[int, ...]) -> tuple[Array, Array]:
@@ -322,7 +359,8 @@ class Estimator(nn.Module):
     geometry = inputs.get('geometry')
     if any(s.use_geometry for s in self.streams) and geometry is None:
       raise ConfigError("model.use_geometry: True needs inputs['geometry']")
-    feats = [self._encode(s, inputs[s.modality], angle, geometry, train) for s in self.streams]
+    geometric = [self._geometric(s, angle, geometry) for s in self.streams]
+    feats = [self._encode(s, inputs[s.modality], g, train) for s, g in zip(self.streams, geometric)]
     if self.fusion == 'mfn':
       y, _ = mfn_lib.MFN(layers=tuple(s.layers for s in self.streams), d_attention=self.mfn_d_attention,
                          d_mem=self.mfn_d_mem, hidden=self.mfn_hidden, dropout=self.mfn_dropout,
@@ -333,7 +371,10 @@ class Estimator(nn.Module):
       y = nn.relu(nn.Dense(width, name=f'head_{i}')(y))
       y = nn.Dropout(self.dropout, deterministic=not train)(y)
     mean, std = self._statistics('force', (2,))
-    force = mean + std * nn.Dense(2, name='out')(y)
+    z = nn.Dense(2, name='out')(y)
+    if self.geometry_skip:
+      z = z + nn.Dense(2, name='geometry_skip')(jnp.concatenate([g for g in geometric if g is not None], axis=-1))
+    force = mean + std * z
     return jnp.where(mask[..., None], force, 0.0)
 
 
