@@ -93,7 +93,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.optim.learning_rate = lr
   c.optim.b1 = 0.9
   c.optim.b2 = 0.999
-  c.optim.schedule = 'constant'     # the paper's; 'warmup_cosine' for short runs (cforce.train.schedule)
+  c.optim.schedule = 'constant'     # the paper's; 'warmup_cosine' for short runs (cforce.training.schedule)
   c.optim.warmup_steps = 0
   c.optim.clip_norm = 0.0           # global-norm gradient clipping, 0 = off
   c.optim.weight_decay = 0.0        # > 0: AdamW

@@ -23,198 +23,14 @@ Table-V box statistics.
 
 from __future__ import annotations
 
-import csv
-import json
-import os
 import pathlib
-import shutil
 import sys
-import tempfile
 from typing import Sequence
 
-import jax
-import numpy as np
-
 from cforce import baselines as baselines_lib
-from cforce import checkpoint as ckpt_lib
-from cforce import metrics as metrics_lib
-from cforce import plots
-from cforce import train as train_lib
+from cforce import evaluation
+from cforce import experiment
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
-from cforce.io import atomic_write_text
-
-BASELINES = ('median', 'ridge')
-CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred',
-              *(f'f{a}_{b}' for b in BASELINES for a in 'xz'))
-_TEMPORAL = {'lstm': 'LSTMs', 'gru': 'GRUs', 'transformer': 'Transformer'}
-_FUSION = {'none': '-', 'concat': 'Concatenation', 'mfn': 'Memory Fusion'}
-_MODALITY = {('shape',): 'Shape', ('flow',): 'Optical Flow', ('shape', 'flow'): 'Shape+Optical Flow'}
-
-
-def restore_variables(workdir: str | os.PathLike, config, model, batch,
-                      checkpoint: str | int = 'best') -> tuple[dict, int]:
-  """The model variables of a run's checkpoint, checked against the model's parameter tree."""
-  ckpts = ckpt_lib.Checkpoints(workdir, keep=config.train.keep_checkpoints)
-  try:
-    raw, step = ckpts.restore_raw(checkpoint)
-  finally:
-    ckpts.close()
-  expected = jax.eval_shape(
-      lambda: model.init({'params': jax.random.PRNGKey(0), 'dropout': jax.random.PRNGKey(1)},
-                         train_lib.model_inputs(batch, config.model), batch['mask'], train=False))
-  ckpt_lib.check_same_tree(raw['params'], expected['params'], f'{workdir}/checkpoints ({checkpoint})')
-  return {'params': raw['params'], **raw.get('model_state', {})}, step
-
-
-def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',
-             data: train_lib.Data | None = None) -> dict:
-  """Evaluates a run on one split and writes DIR/eval/ (see module doc).
-
-  Args:
-    workdir: the run directory of `cforce.train`.
-    checkpoint: 'best', 'latest' or a step number.
-    split: 'test', 'val' or 'train' (of the run's own split).
-    data: the run's data when the caller already has it loaded (train does).
-
-  Returns:
-    The metrics dict written to metrics.json (with 'files': the written paths).
-  """
-  workdir = pathlib.Path(workdir)
-  config = ckpt_lib.load_config(workdir)
-  data = data or train_lib.load_data(config)
-  indices = list(data.split.get(split))
-  if not indices:
-    raise ConfigError(f'{workdir}: the {split} split of this run is empty')
-  model = train_lib.build_model(config)
-  _, first = train_lib.batches_of(data, indices[:1], config)
-  variables, step = restore_variables(workdir, config, model, next(first), checkpoint)
-  predict_fn = jax.jit(train_lib.make_predict(model, config))
-  preds = train_lib.predict_sequences(predict_fn, variables, data, indices, config)
-  target = [data.examples[i]['force'] for i in indices]
-  result = metrics_lib.error_metrics(np.concatenate(preds), np.concatenate(target))
-  names = [data.examples[i]['name'] for i in indices]
-  result.update(split=split, checkpoint=str(checkpoint), step=int(step), network=config.model.name,
-                sequences=names)
-  base_preds = baseline_predictions(data, indices)
-  result['baselines'] = {}
-  for b in BASELINES:
-    m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(target))
-    result['baselines'][b] = {k: m[k] for k in ('mae', 'mse', 'rmse', 'mae_pct_range', 'x', 'z')}
-  result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in BASELINES}
-
-  final = workdir / 'eval'
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix='.eval-', dir=workdir))
-  tmp.chmod(0o755)
-  try:
-    with open(tmp / 'predictions.csv', 'w', newline='') as f:
-      w = csv.writer(f)
-      w.writerow(CSV_HEADER)
-      for i, p, bp in zip(indices, preds, base_preds):
-        e = data.examples[i]
-        for t in range(len(p)):
-          values = [e['force'][t, 0], e['force'][t, 1], p[t, 0], p[t, 1],
-                    *(bp[b][t, a] for b in BASELINES for a in (0, 1))]
-          w.writerow([e['name'], t, f'{float(e["frame_times"][t]):.6f}',
-                      *(f'{float(v):.9g}' for v in values)])
-    lengths = [len(p) for p in preds]
-    figures = []
-    for tag, k in (('longest', int(np.argmax(lengths))), ('shortest', int(np.argmin(lengths)))):
-      e = data.examples[indices[k]]
-      plots.force_over_time(tmp / f'force_{tag}.png', np.asarray(e['frame_times']), e['force'], preds[k],
-                            f'{config.model.name}: {tag} {split} sequence {e["name"]} ({lengths[k]} frames)',
-                            baselines=base_preds[k])
-      figures.append(final / f'force_{tag}.png')
-    plots.error_histogram(tmp / 'error_histogram.png', np.concatenate(preds) - np.concatenate(target))
-    figures.append(final / 'error_histogram.png')
-    result['files'] = {'metrics': str(final / 'metrics.json'),
-                       'predictions': str(final / 'predictions.csv'),
-                       'figures': [str(p) for p in figures]}
-    (tmp / 'metrics.json').write_text(json.dumps(result, indent=2) + '\n')
-    if final.exists():
-      shutil.rmtree(final)
-    os.replace(tmp, final)
-  finally:
-    shutil.rmtree(tmp, ignore_errors=True)
-  return result
-
-
-def baseline_predictions(data: train_lib.Data, indices: Sequence[int]) -> list[dict[str, np.ndarray]]:
-  """{'median', 'ridge'} (T_i, 2) force of each sequence in `indices`, both fitted on the run's training
-  split (cforce.baselines)."""
-  fitted = baselines_lib.Baselines.fit([data.examples[i] for i in data.split.train])
-  return [fitted.predict(data.examples[i]) for i in indices]
-
-
-def read_predictions(path: str | os.PathLike, column: str = 'pred') -> tuple[np.ndarray, np.ndarray]:
-  """(pred, target), each (N, 2) float64 N, from an eval predictions.csv; `column` 'pred' (the network)
-  or a baseline's name."""
-  with open(path, newline='') as f:
-    rows = list(csv.DictReader(f))
-  if not rows:
-    raise ConfigError(f'{path}: no predictions')
-  if f'fx_{column}' not in rows[0]:
-    raise ConfigError(f'{path}: no fx_{column} column (written by an older cforce.evaluate; evaluate again)')
-  pred = np.array([[float(r[f'fx_{column}']), float(r[f'fz_{column}'])] for r in rows])
-  target = np.array([[float(r['fx']), float(r['fz'])] for r in rows])
-  return pred, target
-
-
-def row_labels(config) -> tuple[str, str, str]:
-  """(network, fusion, modality) as Table IV names them."""
-  m = config.model
-  return (_TEMPORAL.get(m.temporal, m.temporal), _FUSION.get(m.fusion, m.fusion),
-          _MODALITY.get(tuple(m.modalities), '+'.join(m.modalities)))
-
-
-def _table_row(label: str, labels: tuple[str, str, str], m: dict, ratios: str) -> str:
-  b = m['abs_error']
-  net, fusion, modality = labels
-  return (f'| {label} | {net} | {fusion} | {modality} | {m["mae"]:.4f} | {m["mse"]:.4f} | '
-          f'{m["rmse"]:.4f} | {ratios} | {b["mean"]:.4f} | {b["q1"]:.4f} | {b["median"]:.4f} | '
-          f'{b["q3"]:.4f} | {b["min"]:.5f} | {b["max"]:.4f} | {b["iqr"]:.4f} |')
-
-
-def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -> str:
-  """Fig 8 box plot and a Table IV/V markdown table of several evaluated runs; returns the table.
-
-  The median and ridge baselines (fitted on each run's training split) are rows of their own, and
-  every network row gives its MAE as a multiple of both. Runs evaluated on the same frames share one
-  pair of baseline rows; otherwise each run's baselines are listed under its name.
-  """
-  out_dir = pathlib.Path(out_dir)
-  abs_errors, net_rows, base_rows = {}, [], {}
-  header = ('| Run | Network | Fusion | Modality | MAE (N) | MSE (N²) | RMSE (N) | MAE / median | '
-            'MAE / ridge | Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |')
-  runs = []
-  for d in workdirs:
-    d = pathlib.Path(d)
-    path = d / 'eval' / 'predictions.csv'
-    if not path.is_file():
-      raise ConfigError(f'{path}: missing — run python -m cforce.evaluate --workdir {d} first')
-    config = ckpt_lib.load_config(d)
-    pred, target = read_predictions(path)
-    base = {b: read_predictions(path, b)[0] for b in BASELINES}
-    runs.append((d, config, pred, target, base))
-  shared = all(r[3].shape == runs[0][3].shape and np.array_equal(r[3], runs[0][3]) and
-               all(np.allclose(r[4][b], runs[0][4][b]) for b in BASELINES) for r in runs)
-  for d, config, pred, target, base in runs:
-    label = d.name
-    while label in abs_errors:
-      label += "'"
-    m = metrics_lib.error_metrics(pred, target)
-    base_m = {b: metrics_lib.error_metrics(base[b], target) for b in BASELINES}
-    ratios = ' | '.join(f'{m["mae"] / base_m[b]["mae"]:.2f}×' for b in BASELINES)
-    abs_errors[label] = np.abs(pred - target).ravel()
-    net_rows.append(_table_row(label, row_labels(config), m, ratios))
-    for b in BASELINES:
-      name = f'{b} baseline' if shared else f'{label}: {b} baseline'
-      if name not in base_rows:
-        base_rows[name] = _table_row(name, ('-', '-', 'train split'), base_m[b], '- | -')
-        abs_errors[name] = np.abs(base[b] - target).ravel()
-  plots.error_boxplot(out_dir / 'boxplot.png', abs_errors)
-  table = '\n'.join([header, '|' + '---|' * 16, *net_rows, *base_rows.values()]) + '\n'
-  atomic_write_text(out_dir / 'table.md', table)
-  return table
 
 
 def _define_flags():
@@ -245,15 +61,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not rest:
       raise ConfigError('--compare: name the run directories to compare')
     out = fv.out or str(pathlib.Path(rest[0]).absolute().parent / 'compare')
-    print(compare(rest, out), end='')
+    print(evaluation.compare(rest, out), end='')
     print(f'box plot: {pathlib.Path(out) / "boxplot.png"}')
     return 0
   if rest:
     raise ConfigError(f'unexpected argument {rest[0]!r} (did you mean --compare?)')
   if not fv.workdir:
     raise ConfigError('--workdir: required (a run directory of cforce.train)')
-  train_lib.enable_compilation_cache()
-  m = evaluate(fv.workdir, checkpoint=fv.checkpoint, split=fv.split)
+  experiment.enable_compilation_cache()
+  m = evaluation.evaluate(fv.workdir, checkpoint=fv.checkpoint, split=fv.split)
   print(f'{m["network"]} step {m["step"]} on {m["split"]} ({len(m["sequences"])} sequences, '
         f'{m["num_frames"]} frames): MAE {m["mae"]:.4f} N  MSE {m["mse"]:.6f} N²  RMSE {m["rmse"]:.4f} N')
   for axis in ('x', 'z'):
@@ -264,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   print(f'metrics: {m["files"]["metrics"]}')
   print(f'figures: {", ".join(m["files"]["figures"])}')
   return 0
+
 
 
 if __name__ == '__main__':

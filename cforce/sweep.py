@@ -37,7 +37,8 @@ import ml_collections
 import numpy as np
 
 from cforce import checkpoint as ckpt_lib
-from cforce import train as train_lib
+from cforce import experiment
+from cforce import training
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
 from cforce.io import atomic_write_text
 
@@ -58,13 +59,13 @@ def _masked_mae(pred: np.ndarray, batch: dict) -> tuple[np.ndarray, float]:
 def _split_mae(predict_k, params_k, data, indices, config) -> np.ndarray:
   """(K,) MAE of every model over the sequences in `indices`."""
   total, count = 0.0, 0.0
-  for batch in train_lib.batches_of(data, indices, config)[1]:
+  for batch in experiment.batches_of(data, indices, config)[1]:
     s, c = _masked_mae(np.asarray(predict_k(params_k, batch)), batch)
     total, count = total + s, count + c
   return total / count
 
 
-def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
+def fit_grid(config: ml_collections.ConfigDict, data: experiment.Data,
              points: Sequence[tuple[float, float]], *, vmapped: bool = True,
              progress: bool = True) -> tuple[list[dict], dict]:
   """Trains every (α, β) point.
@@ -78,13 +79,13 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
   t_start = time.time()
   first_epochs, steady = 0.0, 0.0
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
-  epochs, steps_per_epoch = train_lib.duration(config, len(data.split.train))
-  model = train_lib.build_model(config)
-  tx = train_lib.make_optimizer(config, epochs * steps_per_epoch)
-  _, first = train_lib.batches_of(data, data.split.train[:1], config)
-  state0 = train_lib.init_state(config, model, tx, next(first), train_lib.data_statistics(data, config))
-  step = train_lib.make_train_step(model, tx, config)
-  predict = train_lib.make_predict(model, config)
+  epochs, steps_per_epoch = training.duration(config, len(data.split.train))
+  model = experiment.build_model(config)
+  tx = training.make_optimizer(config, epochs * steps_per_epoch)
+  _, first = experiment.batches_of(data, data.split.train[:1], config)
+  state0 = training.init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  step = training.make_train_step(model, tx, config)
+  predict = experiment.make_predict(model, config)
   # Per-model values carry a leading K axis on the host side in both modes; sequentially the device
   # state stays un-stacked so the baseline runs exactly the trainer's step.
   if vmapped:
@@ -128,14 +129,14 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
     bad = np.zeros(k, int)
     stopped = np.zeros(k, bool)
     diverged = np.zeros(k, bool)
-    best_vars = jax.device_get(stacked(train_lib.variables_of(states)))
+    best_vars = jax.device_get(stacked(experiment.variables_of(states)))
     desc = f'{len(group)} points vmapped' if vmapped else f'alpha={group[0][0]:g} beta={group[0][1]:g}'
     bar = tqdm(total=steps_per_epoch * epochs, desc=desc, unit='step', file=sys.stderr,
                disable=not progress, dynamic_ncols=True)
     t_group = time.time()
     epoch_ends = []
     for epoch in range(epochs):
-      for batch in train_lib.batches_of(data, data.split.train, config, epoch=epoch)[1]:
+      for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch)[1]:
         states, loss = step_k(states, batch, alphas, betas)
         loss = np.asarray(loss)
         diverged |= ~np.isfinite(loss)
@@ -143,7 +144,7 @@ def fit_grid(config: ml_collections.ConfigDict, data: train_lib.Data,
         bar.set_postfix(epoch=epoch + 1, loss=np.array2string(loss, precision=4, max_line_width=60))
       if diverged.all():
         break
-      variables = stacked(train_lib.variables_of(states))
+      variables = stacked(experiment.variables_of(states))
       if data.split.val:
         val = _split_mae(predict_k, variables, data, data.split.val, config)
       else:
@@ -194,13 +195,13 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
               mode: str = 'vmapped') -> dict:
   """Trains the grid ('vmapped', 'sequential', or 'both' to measure the speed-up) and writes DIR's
   results; returns {'rows', 'timing_s', 'speedup', 'max_abs_diff_val_mae'}."""
-  config = train_lib.resolve_config(config)
+  config = experiment.resolve_config(config)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   ckpt_lib.save_config(workdir, config)
   points = grid_points(alphas if alphas is not None else config.sweep.alpha,
                        betas if betas is not None else config.sweep.beta)
-  data = train_lib.load_data(config)
+  data = experiment.load_data(config)
   timing, rows = {}, {}
   for m in (('vmapped', 'sequential') if mode == 'both' else (mode,)):
     rows[m], timing[m] = fit_grid(config, data, points, vmapped=m == 'vmapped')
@@ -245,12 +246,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   flags.DEFINE_boolean('speedup', False, 'train both ways and report the vmap speed-up', flag_values=fv)
   print_help_if_asked(argv, fv, 'python -m cforce.sweep --config experiments/X.py --workdir DIR '
                       '[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--sequential | --speedup]')
-  config = train_lib.parse_config_flags(argv, fv, holder)
+  config = experiment.parse_config_flags(argv, fv, holder)
   if not fv.workdir:
     raise ConfigError('--workdir: required (the sweep output folder)')
   if fv.sequential and fv.speedup:
     raise ConfigError('--sequential and --speedup exclude each other')
-  train_lib.enable_compilation_cache()
+  experiment.enable_compilation_cache()
   mode = 'both' if fv.speedup else 'sequential' if fv.sequential else 'vmapped'
   out = run_sweep(config, fv.workdir, alphas=_floats(fv.alpha, 'alpha'), betas=_floats(fv.beta, 'beta'),
                   mode=mode)

@@ -305,3 +305,21 @@ def test_geometry_options_need_geometric_inputs():
     cfg[field] = True
     with pytest.raises(ConfigError, match=f'model.{field}'):
       estimator.build(cfg)
+
+
+def test_the_flow_stream_has_its_own_backbone_fields():
+  cfg = _tiny_config('lstm_concat', frozen=False)
+  cfg.backbone.width_flow, cfg.backbone.depth_flow, cfg.backbone.variant_flow = 4, 34, 'torchvision'
+  assert estimator.backbone_architecture(cfg, 'shape') == (18, 'keras', 8)
+  assert estimator.backbone_architecture(cfg, 'flow') == (34, 'torchvision', 4)
+  net = estimator.build(cfg)
+  _, variables = jax.eval_shape(net.init_with_output, jax.random.key(0), _inputs(cfg, frozen=False), MASK)
+  assert variables['params']['shape_backbone']['conv1']['kernel'].shape[-1] == 8
+  assert variables['params']['flow_backbone']['conv1']['kernel'].shape[-1] == 4
+  assert len(variables['params']['flow_backbone']) > len(variables['params']['shape_backbone'])  # 34 > 18 layers
+  cfg.backbone.variant_flow = 'caffe2'
+  with pytest.raises(ConfigError, match='model.backbone.variant_flow'):
+    estimator.build(cfg)
+  cfg.backbone.variant_flow, cfg.backbone.depth_flow = '', 35
+  with pytest.raises(ConfigError, match='model.backbone.depth_flow'):
+    estimator.build(cfg)

@@ -11,7 +11,10 @@ import pytest
 import tinydata
 from cforce import checkpoint
 from cforce import evaluate
-from cforce import train
+from cforce import evaluation
+from cforce import experiment
+from cforce import training
+from cforce.data import pipeline
 from cforce.errors import CheckpointError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -31,7 +34,7 @@ def runs(tmp_path_factory):
     c.data.pad_multiple = 40
     c.train.epochs = epochs
     c.train.evaluate = name == 'a'
-    out[name] = (root / name, train.train_and_evaluate(c, root / name))
+    out[name] = (root / name, training.train_and_evaluate(c, root / name))
   return out
 
 
@@ -39,7 +42,7 @@ def test_metrics_equal_numpy_from_saved_predictions(runs):
   workdir, res = runs['a']
   m = json.loads((workdir / 'eval' / 'metrics.json').read_text())
   assert m['step'] == res['step'] and m['split'] == 'test' and m['network'] == 'lstm_shape'
-  pred, target = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv')
+  pred, target = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv')
   assert len(pred) == m['num_frames']
   with open(workdir / 'eval' / 'predictions.csv') as f:
     names = {line.split(',')[0] for line in f.read().splitlines()[1:]}
@@ -71,13 +74,13 @@ def test_baselines_fitted_on_the_training_split(runs):
   workdir, _ = runs['a']
   m = json.loads((workdir / 'eval' / 'metrics.json').read_text())
   config = checkpoint.load_config(workdir)
-  data = train.load_data(config)
+  data = experiment.load_data(config)
   train_force = np.concatenate([data.examples[i]['force'] for i in data.split.train])
   for b in ('median', 'ridge'):
-    pred, target = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv', b)
+    pred, target = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', b)
     np.testing.assert_allclose(m['baselines'][b]['mae'], np.abs(pred - target).mean(), rtol=1e-6)
     np.testing.assert_allclose(m['ratio'][b], m['mae'] / m['baselines'][b]['mae'], rtol=1e-9)
-  pred, _ = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv', 'median')
+  pred, _ = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', 'median')
   np.testing.assert_allclose(pred, np.broadcast_to(np.median(train_force, 0), pred.shape), rtol=1e-6)
 
 
@@ -85,16 +88,16 @@ def test_predictions_match_a_fresh_forward_pass(runs):
   """The CSV holds the restored best checkpoint's predictions, frame by frame."""
   workdir, _ = runs['a']
   config = checkpoint.load_config(workdir)
-  data = train.load_data(config)
-  model = train.build_model(config)
+  data = experiment.load_data(config)
+  model = experiment.build_model(config)
   ckpts = checkpoint.Checkpoints(workdir)
   raw, _ = ckpts.restore_raw('best')
   ckpts.close()
   i = data.split.test[0]
-  batch = train.pipeline.collate([data.items[i]], 1, 1)
+  batch = pipeline.collate([data.items[i]], 1, 1)
   pred = np.asarray(model.apply({'params': raw['params'], **raw['model_state']},
-                                train.model_inputs(batch, config.model), batch['mask']))[0]
-  csv_pred, csv_target = evaluate.read_predictions(workdir / 'eval' / 'predictions.csv')
+                                experiment.model_inputs(batch, config.model), batch['mask']))[0]
+  csv_pred, csv_target = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv')
   n = data.lengths[i]
   np.testing.assert_allclose(csv_pred[:n], pred, rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(csv_target[:n], data.examples[i]['force'], rtol=1e-6)
@@ -125,7 +128,7 @@ def test_cli_latest_and_compare(runs, capsys, monkeypatch):
 def test_missing_step_and_other_model(runs, tmp_path):
   wa, _ = runs['a']
   with pytest.raises(CheckpointError, match='no checkpoint at step 99999'):
-    evaluate.evaluate(wa, checkpoint=99999)
+    evaluation.evaluate(wa, checkpoint=99999)
   # A config claiming another network than the checkpoint's: one clear error.
   other = tmp_path / 'other'
   other.mkdir()
@@ -135,4 +138,4 @@ def test_missing_step_and_other_model(runs, tmp_path):
   c.model.head = (12, 8)
   checkpoint.save_config(other, c)
   with pytest.raises(CheckpointError, match='another model'):
-    evaluate.evaluate(other)
+    evaluation.evaluate(other)

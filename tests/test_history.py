@@ -31,3 +31,14 @@ def test_jax_batched_equals_numpy_per_sequence():
   got = np.asarray(jax.jit(lambda a: history.causal_history(a, jnp))(x))
   want = np.stack([history.causal_history(s) for s in x])
   np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
+def test_step_by_step_equals_the_whole_sequence():
+  rng = np.random.default_rng(3)
+  x = rng.normal(size=(2, 8, 3)).astype(np.float32)
+  want = history.causal_history(x.astype(np.float64))
+  state = history.initial_state(2, 3)
+  step = jax.jit(history.step)
+  for t in range(8):
+    state, row = step(state, jnp.asarray(x[:, t]))
+    np.testing.assert_allclose(np.asarray(row), want[:, t], rtol=1e-5, atol=1e-6)

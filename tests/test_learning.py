@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 import tinydata
-from cforce import evaluate
+from cforce import evaluation
+from cforce import experiment
 from cforce import prepare
-from cforce import train
+from cforce import training
 from cforce.data import sim
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -43,10 +44,10 @@ def test_small_network_fits_simulated_sequences_far_below_the_median(simulated, 
   c.optim.schedule, c.optim.learning_rate, c.optim.warmup_steps = 'warmup_cosine', 1e-2, 20
   c.train.steps, c.train.batch_size, c.train.eval_every = 300, 4, 50
   c.train.evaluate = False
-  config = train.resolve_config(c)
-  train.train(config, tmp_path / 'run')
+  config = experiment.resolve_config(c)
+  training.train(config, tmp_path / 'run')
   log = [json.loads(l) for l in (tmp_path / 'run' / 'metrics.jsonl').read_text().splitlines()]
-  data = train.load_data(config)
+  data = experiment.load_data(config)
   force = np.concatenate([data.examples[i]['force'] for i in data.split.train])
   median_mae = float(np.abs(force - np.median(force, 0)).mean())
   assert log[-1]['step'] >= 300
@@ -67,7 +68,7 @@ def test_network_with_geometry_history_beats_the_median_on_held_out_sequences(si
   c.optim.weight_decay, c.optim.clip_norm = 0.1, 1.0
   c.train.steps, c.train.batch_size, c.train.eval_every = 300, 4, 1000
   c.train.evaluate = False
-  config = train.resolve_config(c)
-  train.train(config, tmp_path / 'run')
-  m = evaluate.evaluate(tmp_path / 'run', checkpoint='latest', split='test')
+  config = experiment.resolve_config(c)
+  training.train(config, tmp_path / 'run')
+  m = evaluation.evaluate(tmp_path / 'run', checkpoint='latest', split='test')
   assert m['ratio']['median'] < 0.7, (m['mae'], m['baselines'])

@@ -8,8 +8,8 @@ import jax
 import numpy as np
 
 import tinydata
+from cforce import experiment
 from cforce import sweep
-from cforce import train
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'experiments'))
@@ -22,8 +22,8 @@ def test_vmapped_equals_sequential(tmp_path):
   c.data.dir = str(tinydata.write_tiny_dataset(tmp_path / 'prepared'))
   c.data.pad_multiple = 40
   c.train.epochs = 2
-  config = train.resolve_config(c)
-  data = train.load_data(config)
+  config = experiment.resolve_config(c)
+  data = experiment.load_data(config)
   points = sweep.grid_points([0.0, 100.0], [1.5, 2.75])
   vm, _ = sweep.fit_grid(config, data, points, vmapped=True, progress=False)
   seq, _ = sweep.fit_grid(config, data, points, vmapped=False, progress=False)

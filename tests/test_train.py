@@ -17,7 +17,9 @@ import pytest
 
 import tinydata
 from cforce import checkpoint
+from cforce import experiment
 from cforce import train
+from cforce import training
 from cforce.preprocess import history, moments
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -45,13 +47,13 @@ def _leaves(tree):
 
 
 def test_train_step_lowers_the_loss(data_dir):
-  config = train.resolve_config(_config(data_dir))
-  data = train.load_data(config)
-  model, tx = train.build_model(config), train.make_optimizer(config, 100)
-  _, it = train.batches_of(data, data.split.train[:2], config)
+  config = experiment.resolve_config(_config(data_dir))
+  data = experiment.load_data(config)
+  model, tx = experiment.build_model(config), training.make_optimizer(config, 100)
+  _, it = experiment.batches_of(data, data.split.train[:2], config)
   batch = next(it)
-  state = train.init_state(config, model, tx, batch)
-  step = jax.jit(train.make_train_step(model, tx, config), donate_argnums=0)
+  state = training.init_state(config, model, tx, batch)
+  step = jax.jit(training.make_train_step(model, tx, config), donate_argnums=0)
   first = None
   for _ in range(15):
     state, loss = step(state, batch, jnp.float32(10.0), jnp.float32(2.75))
@@ -62,7 +64,7 @@ def test_train_step_lowers_the_loss(data_dir):
 
 def test_run_resume_identical(data_dir, tmp_path):
   config = _config(data_dir, epochs=2)
-  straight, _ = train.train(train.resolve_config(config), tmp_path / 'straight')
+  straight, _ = training.train(experiment.resolve_config(config), tmp_path / 'straight')
   log = [json.loads(l) for l in (tmp_path / 'straight' / 'metrics.jsonl').read_text().splitlines()]
   assert [r['epoch'] for r in log] == [1, 2]
   assert log[-1]['train_loss'] < log[0]['train_loss']
@@ -70,7 +72,7 @@ def test_run_resume_identical(data_dir, tmp_path):
   assert list((tmp_path / 'straight' / 'tensorboard').glob('events.out.tfevents.*'))
 
   # The same run interrupted after one epoch, then the same command again.
-  first, _ = train.train(train.resolve_config(_config(data_dir, epochs=1)), tmp_path / 'resumed')
+  first, _ = training.train(experiment.resolve_config(_config(data_dir, epochs=1)), tmp_path / 'resumed')
   saved_step = int(first['step'])
   ckpts = checkpoint.Checkpoints(tmp_path / 'resumed')
   assert ckpts.latest_step() == saved_step and ckpts.best_step() == saved_step
@@ -79,7 +81,7 @@ def test_run_resume_identical(data_dir, tmp_path):
   assert step == saved_step
   for a, b in zip(_leaves(restored['params']), _leaves(first['params'])):
     np.testing.assert_array_equal(a, b)
-  resumed, _ = train.train(train.resolve_config(config), tmp_path / 'resumed')
+  resumed, _ = training.train(experiment.resolve_config(config), tmp_path / 'resumed')
   assert int(resumed['step']) == int(straight['step']) == 2 * saved_step
   for a, b in zip(_leaves(resumed['params']), _leaves(straight['params'])):
     np.testing.assert_array_equal(a, b)
@@ -90,7 +92,7 @@ def test_run_resume_identical(data_dir, tmp_path):
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsys, monkeypatch):
   monkeypatch.setenv('CFORCE_JAX_CACHE', jax.config.jax_compilation_cache_dir)
   workdir = tmp_path / 'run'
-  state, _ = train.train(train.resolve_config(_config(data_dir, epochs=1)), workdir)
+  state, _ = training.train(experiment.resolve_config(_config(data_dir, epochs=1)), workdir)
   good = _leaves(state['params'])
   args = ['cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_shape'),
           '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
@@ -111,11 +113,11 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsy
 def test_checkpoint_from_another_model_is_refused(data_dir, tmp_path):
   from cforce.errors import CheckpointError
   workdir = tmp_path / 'run'
-  train.train(train.resolve_config(_config(data_dir, epochs=1)), workdir)
+  training.train(experiment.resolve_config(_config(data_dir, epochs=1)), workdir)
   other = _config(data_dir, epochs=2)
   other.model.head = (12, 8)
   with pytest.raises(CheckpointError, match='another model'):
-    train.train(train.resolve_config(other), workdir)
+    training.train(experiment.resolve_config(other), workdir)
 
 
 def test_unknown_config_key_is_one_line_exit_2(tmp_path):
@@ -148,7 +150,7 @@ def test_paper_configs_read_like_table_iii():
 def test_cross_validation_folds(data_dir, tmp_path):
   c = _config(data_dir, epochs=1)
   c.data.num_folds = 2
-  summary = train.train_folds(c, tmp_path / 'cv')
+  summary = training.train_folds(c, tmp_path / 'cv')
   assert [r['fold'] for r in summary['folds']] == [0, 1]
   maes = np.array([r['mae'] for r in summary['folds']])
   assert summary['mae']['mean'] == pytest.approx(maes.mean())
@@ -168,21 +170,21 @@ def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
   variables = jax.device_get(net.init(jax.random.PRNGKey(7), np.zeros((1, 16, 16, 3), np.float32)))
   config.model.backbone.weights = str(convert.save_converted(variables, tmp_path / 'w', depth=18,
                                                              variant='keras'))
-  config = train.resolve_config(config)
-  data = train.load_data(config)
+  config = experiment.resolve_config(config)
+  data = experiment.load_data(config)
   assert data.prepare is not None and data.items[0]['shape'].dtype == np.uint8
-  model, tx = train.build_model(config), train.make_optimizer(config, 100)
-  _, it = train.batches_of(data, data.split.train[:2], config)
+  model, tx = experiment.build_model(config), training.make_optimizer(config, 100)
+  _, it = experiment.batches_of(data, data.split.train[:2], config)
   batch = next(it)
   assert batch['shape'].shape[2:] == (16, 16, 3)
-  state = train.init_state(config, model, tx, batch)
+  state = training.init_state(config, model, tx, batch)
   for a, b in zip(_leaves(state['params']['shape_backbone']), _leaves(variables['params'])):
     np.testing.assert_array_equal(a, b)
   for a, b in zip(_leaves(state['model_state']['batch_stats']['shape_backbone']),
                   _leaves(variables['batch_stats'])):
     np.testing.assert_array_equal(a, b)
   before = _leaves(state['params']['shape_backbone'])
-  step = jax.jit(train.make_train_step(model, tx, config), donate_argnums=0)
+  step = jax.jit(training.make_train_step(model, tx, config), donate_argnums=0)
   state, loss = step(state, batch, jnp.float32(0.0), jnp.float32(2.75))
   assert np.isfinite(float(loss))
   after = _leaves(state['params']['shape_backbone'])
@@ -207,44 +209,44 @@ def test_input_statistics_use_training_frames_only():
 def test_statistics_live_in_the_checkpointed_variables(data_dir):
   """The training split's statistics replace the identity, shift the output by force_mean and scale it
   by force_std, and standardize=False leaves the identity."""
-  config = train.resolve_config(_config(data_dir))
-  data = train.load_data(config)
-  stats = train.data_statistics(data, config)
+  config = experiment.resolve_config(_config(data_dir))
+  data = experiment.load_data(config)
+  stats = experiment.data_statistics(data, config)
   assert set(stats) == {'angle_mean', 'angle_std', 'force_mean', 'force_std', 'shape_mean', 'shape_std'}
-  model, tx = train.build_model(config), train.make_optimizer(config, 100)
-  _, it = train.batches_of(data, data.split.train[:2], config)
+  model, tx = experiment.build_model(config), training.make_optimizer(config, 100)
+  _, it = experiment.batches_of(data, data.split.train[:2], config)
   batch = next(it)
-  state = train.init_state(config, model, tx, batch, stats)
+  state = training.init_state(config, model, tx, batch, stats)
   for k, v in stats.items():
     np.testing.assert_array_equal(state['model_state']['stats'][k], v)
-  predict = jax.jit(train.make_predict(model, config))
-  pred = np.asarray(predict(train.variables_of(state), batch))
-  ident = jax.tree_util.tree_map(lambda x: x, train.variables_of(state))
+  predict = jax.jit(experiment.make_predict(model, config))
+  pred = np.asarray(predict(experiment.variables_of(state), batch))
+  ident = jax.tree_util.tree_map(lambda x: x, experiment.variables_of(state))
   ident['stats'] = dict(ident['stats'], force_mean=jnp.zeros(2), force_std=jnp.ones(2))
   raw = np.asarray(predict(ident, batch))
   m = batch['mask']
   np.testing.assert_allclose(pred[m], stats['force_mean'] + stats['force_std'] * raw[m], rtol=1e-5, atol=1e-7)
   config.model.standardize = False
-  assert train.data_statistics(data, config) is None
+  assert experiment.data_statistics(data, config) is None
 
 
 def test_statistics_of_a_flow_only_network_and_of_geometry_history(data_dir):
   """A network reads only its own statistics: a flow-only network no tip angle's; with
   model.geometry_history the moments and angle enter as their causal history's statistics."""
-  config = train.resolve_config(_config(data_dir, network='lstm_flow'))
-  data = train.load_data(config)
-  model, tx = train.build_model(config), train.make_optimizer(config, 100)
-  batch = next(train.batches_of(data, data.split.train[:2], config)[1])
-  state = train.init_state(config, model, tx, batch, train.data_statistics(data, config))
+  config = experiment.resolve_config(_config(data_dir, network='lstm_flow'))
+  data = experiment.load_data(config)
+  model, tx = experiment.build_model(config), training.make_optimizer(config, 100)
+  batch = next(experiment.batches_of(data, data.split.train[:2], config)[1])
+  state = training.init_state(config, model, tx, batch, experiment.data_statistics(data, config))
   assert set(state['model_state']['stats']) == {'force_mean', 'force_std', 'flow_mean', 'flow_std'}
 
-  config = train.resolve_config(_config(data_dir))
+  config = experiment.resolve_config(_config(data_dir))
   config.model.use_geometry = config.model.geometry_history = config.model.geometry_skip = True
-  data = train.load_data(config)
-  stats = train.data_statistics(data, config)
-  model = train.build_model(config)
-  batch = next(train.batches_of(data, data.split.train[:2], config)[1])
-  state = train.init_state(config, model, tx, batch, stats)
+  data = experiment.load_data(config)
+  stats = experiment.data_statistics(data, config)
+  model = experiment.build_model(config)
+  batch = next(experiment.batches_of(data, data.split.train[:2], config)[1])
+  state = training.init_state(config, model, tx, batch, stats)
   kept = state['model_state']['stats']
   assert set(kept) == {'force_mean', 'force_std', 'shape_mean', 'shape_std', 'history_mean', 'history_std'}
   assert kept['history_mean'].shape == (49,)
@@ -253,23 +255,23 @@ def test_statistics_of_a_flow_only_network_and_of_geometry_history(data_dir):
       for i in data.split.train])
   np.testing.assert_allclose(kept['history_mean'], want.mean(0), rtol=1e-4, atol=1e-6)
   assert 'geometry_skip' in state['params']
-  pred = np.asarray(jax.jit(train.make_predict(model, config))(train.variables_of(state), batch))
+  pred = np.asarray(jax.jit(experiment.make_predict(model, config))(experiment.variables_of(state), batch))
   assert np.all(np.isfinite(pred))
 
 
 def test_warmup_cosine_schedule():
   c = _config('unused')
   c.optim.schedule, c.optim.learning_rate, c.optim.warmup_steps = 'warmup_cosine', 1e-2, 10
-  lr = train.schedule(c, 110)
+  lr = training.schedule(c, 110)
   assert float(lr(0)) == 0.0 and abs(float(lr(10)) - 1e-2) < 1e-9
   assert abs(float(lr(60)) - 5e-3) < 1e-6 and float(lr(110)) < 1e-9
   c.optim.schedule = 'constant'
-  assert float(train.schedule(c, 110)(77)) == 1e-2
+  assert float(training.schedule(c, 110)(77)) == 1e-2
 
 
 def test_steps_set_the_duration():
   c = _config('unused')
   c.train.batch_size, c.train.epochs = 4, 3
-  assert train.duration(c, 10) == (3, 3)
+  assert training.duration(c, 10) == (3, 3)
   c.train.steps = 20
-  assert train.duration(c, 10) == (7, 3)  # 20 steps of 3 per epoch, rounded up to whole epochs
+  assert training.duration(c, 10) == (7, 3)  # 20 steps of 3 per epoch, rounded up to whole epochs

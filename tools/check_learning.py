@@ -19,7 +19,9 @@ import sys
 
 import numpy as np
 
+from cforce import experiment
 from cforce import train
+from cforce import training
 from cforce.errors import ConfigError, cli_main
 
 
@@ -43,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
   folds = int(_pop(argv, '--folds', '4'))
   workdir = pathlib.Path(_pop(argv, '--workdir', f'runs/check-seed{seed}'))
   fv, holder = train._define_flags(argv)  # pylint: disable=protected-access
-  config = train.parse_config_flags(argv, fv, holder)
+  config = experiment.parse_config_flags(argv, fv, holder)
   d = config.data
   d.sim_seed = seed
   if num:
@@ -55,8 +57,8 @@ def main(argv: list[str] | None = None) -> int:
   d.split, d.num_folds = 'kfold', folds
   if folds < 2:
     raise ConfigError('--folds: needs at least 2')
-  train.enable_compilation_cache()
-  summary = train.train_folds(config, workdir)
+  experiment.enable_compilation_cache()
+  summary = training.train_folds(config, workdir)
   rows = summary['folds']
   print(f'\n{config.model.name} on {tag}, {folds}-fold CV (test MAE, N):')
   print('| fold | network | median | ridge | network / median | network / ridge |')

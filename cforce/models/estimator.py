@@ -8,6 +8,8 @@ A network has one stream per modality ('shape' images, 'flow' stacked TV-L1 flow
 The backbone runs time-distributed (the (B, T) frames reshaped to one B·T batch through one set of
 weights). With `model.backbone.frozen` the network takes cached backbone features instead of images and
 holds no backbone parameters; `backbone(model_cfg, modality)` is the network that computes the cache.
+Each stream has its own ResNet: `model.backbone.{depth,variant,width}`, which the flow stream overrides
+with `depth_flow`, `variant_flow`, `width_flow` where set (`backbone_architecture`).
 
 Temporal blocks and fusion:
   fusion 'none'   one modality; its LSTM/GRU stack or transformer decoder feeds the head.
@@ -132,7 +134,9 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.fusion = row['fusion']
   cfg.backbone = ml_collections.ConfigDict(dict(
       depth=101, variant='keras', width=64, weights='', frozen=False, train_batch_norm=False,
-      normalization_shape='keras_caffe', normalization_flow='flow'))
+      normalization_shape='keras_caffe', normalization_flow='flow',
+      # the flow stream's own ResNet; 0 / '' = the same as the shape stream's
+      depth_flow=0, variant_flow='', width_flow=0))
   cfg.flow_stack = 10
   cfg.shape_dense = row.get('shape_dense', 2048)
   cfg.flow_dense = row.get('flow_dense', 1024)
@@ -142,7 +146,9 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.geometry_skip = False  # a linear path from the geometric inputs to the output
   cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
   cfg.flow_layers = row.get('flow_layers', (256, 64))
-  cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True))
+  # stream_window: past steps a streamed (cforce.stream) transformer attends to, 25.6 s at 10 Hz
+  cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True,
+                                                   stream_window=256))
   cfg.mfn = ml_collections.ConfigDict(dict(d_attention=128, d_mem=32, hidden=32, dropout=0.0,
                                            gates_see_memory=True))
   cfg.head = row.get('head', (2048, 1024))
@@ -175,6 +181,33 @@ def _in_channels(model_cfg: ml_collections.ConfigDict, modality: str) -> int:
   return 2 * flow_stack
 
 
+def backbone_architecture(model_cfg: ml_collections.ConfigDict, modality: str) -> tuple[int, str, int]:
+  """(depth, variant, width) of a modality's ResNet: `model.backbone.{depth,variant,width}`, for the
+  flow stream overridden by `depth_flow`, `variant_flow`, `width_flow` where those are set.
+
+  Raises ConfigError naming the field of an unknown depth or variant.
+  """
+  bb = model_cfg.backbone
+  depth, variant, width, suffix = int(bb.depth), str(bb.variant), int(bb.width), ''
+  if modality == 'flow':
+    if bb.get('depth_flow', 0):
+      depth, suffix = int(bb.depth_flow), '_flow'
+    if bb.get('variant_flow', ''):
+      variant = str(bb.variant_flow)
+    if bb.get('width_flow', 0):
+      width = int(bb.width_flow)
+  try:
+    resnet.architecture(depth)
+  except ValueError as e:
+    raise ConfigError(f'model.backbone.depth{suffix}: {e}') from None
+  if variant not in resnet.VARIANTS:
+    field = 'variant_flow' if modality == 'flow' and bb.get('variant_flow', '') else 'variant'
+    raise ConfigError(f'model.backbone.{field}: must be one of {resnet.VARIANTS}, got {variant!r}')
+  if width < 1:
+    raise ConfigError(f'model.backbone.width: must be ≥ 1, got {width}')
+  return depth, variant, width
+
+
 def backbone(model_cfg: ml_collections.ConfigDict, modality: str) -> resnet.ResNet:
   """The ResNet of a modality's stream (flow: 2·model.flow_stack input channels), for feature caching.
 
@@ -183,15 +216,8 @@ def backbone(model_cfg: ml_collections.ConfigDict, modality: str) -> resnet.ResN
   """
   if modality not in MODALITIES:
     raise ConfigError(f'modality: unknown {modality!r}; expected one of {MODALITIES}')
-  bb = model_cfg.backbone
-  try:
-    resnet.architecture(int(bb.depth))
-  except ValueError as e:
-    raise ConfigError(f'model.backbone.depth: {e}') from None
-  if bb.variant not in resnet.VARIANTS:
-    raise ConfigError(f'model.backbone.variant: must be one of {resnet.VARIANTS}, got {bb.variant!r}')
-  return resnet.ResNet(depth=int(bb.depth), variant=bb.variant, in_channels=_in_channels(model_cfg, modality),
-                       width=int(bb.width))
+  depth, variant, width = backbone_architecture(model_cfg, modality)
+  return resnet.ResNet(depth=depth, variant=variant, in_channels=_in_channels(model_cfg, modality), width=width)
 
 
 def _check(cond: bool, field: str, problem: str) -> None:
@@ -205,9 +231,11 @@ def _sizes(value: Sequence[int], field: str) -> tuple[int, ...]:
   return sizes
 
 
-def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
+def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Estimator:
   """The estimator module described by a model config (schema in `default_model_config`).
 
+  With `streaming`, the module keeps its recurrent state in the `carry` collection between calls (see
+  `Estimator`); its parameters are the same as without.
   Raises ConfigError naming the field for an inconsistent config.
   """
   modalities = tuple(model_cfg.modalities)
@@ -252,16 +280,21 @@ def build(model_cfg: ml_collections.ConfigDict) -> Estimator:
                               backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
                               backbone_width=net.width, in_channels=net.in_channels))
   tcfg, mcfg = model_cfg.transformer, model_cfg.mfn
+  if streaming and model_cfg.temporal == 'transformer':
+    _check(bool(tcfg.causal), 'transformer.causal', 'a streamed transformer must be causal: a frame cannot '
+           'attend to frames that have not arrived')
+    _check(int(tcfg.get('stream_window', 256)) >= 1, 'transformer.stream_window', 'must be ≥ 1')
   return Estimator(
       streams=tuple(streams), temporal=model_cfg.temporal, fusion=model_cfg.fusion,
       head=_sizes(model_cfg.head, 'head'), dropout=float(model_cfg.dropout),
       train_batch_norm=bool(model_cfg.backbone.train_batch_norm),
       transformer_layers=int(tcfg.num_layers), transformer_heads=int(tcfg.num_heads),
       transformer_mlp_dim=int(tcfg.mlp_dim), transformer_dropout=float(tcfg.dropout),
-      transformer_causal=bool(tcfg.causal), mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
+      transformer_causal=bool(tcfg.causal), transformer_window=int(tcfg.get('stream_window', 256)),
+      mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
       mfn_hidden=int(mcfg.hidden), mfn_dropout=float(mcfg.dropout),
       mfn_gates_see_memory=bool(mcfg.gates_see_memory), geometry_history=geometry_history,
-      geometry_skip=geometry_skip)
+      geometry_skip=geometry_skip, streaming=bool(streaming))
 
 
 class Estimator(nn.Module):
@@ -278,6 +311,7 @@ class Estimator(nn.Module):
   transformer_mlp_dim: int = 2
   transformer_dropout: float = 0.0
   transformer_causal: bool = True
+  transformer_window: int = 256
   mfn_d_attention: int = 128
   mfn_d_mem: int = 32
   mfn_hidden: int = 32
@@ -285,6 +319,7 @@ class Estimator(nn.Module):
   mfn_gates_see_memory: bool = True
   geometry_history: bool = False
   geometry_skip: bool = False
+  streaming: bool = False
 
   def _geometric(self, spec: StreamSpec, angle: Array | None, geometry: Array | None) -> Array | None:
     """The stream's standardised geometric inputs (B, T, G): tip angle (rad) and shape moments, or
@@ -303,7 +338,15 @@ class Estimator(nn.Module):
       signals.append(geometry.astype(jnp.float32))
     if spec.use_angle:
       signals.append((angle * (math.pi / 180.0)).astype(jnp.float32)[..., None])
-    return self._standardized('history', history.causal_history(jnp.concatenate(signals, axis=-1), jnp))
+    signals = jnp.concatenate(signals, axis=-1)
+    if not self.streaming:
+      return self._standardized('history', history.causal_history(signals, jnp))
+    # One step at a time (T = 1): the history's state (first frame, last frames, extremes) is carried.
+    held = self.variable('carry', 'history', lambda: history.initial_state(*signals.shape[::2]))
+    state, h = history.step(held.value, signals[:, 0])
+    if not self.is_initializing():
+      held.value = state
+    return self._standardized('history', h[:, None])
 
   def _encode(self, spec: StreamSpec, x: Array, geometric: Array | None, train: bool) -> Array:
     """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+ G])."""
@@ -342,8 +385,9 @@ class Estimator(nn.Module):
     if self.temporal == 'transformer':
       return transformer_lib.TransformerDecoder(
           num_layers=self.transformer_layers, num_heads=self.transformer_heads, mlp_dim=self.transformer_mlp_dim,
-          dropout=self.transformer_dropout, causal=self.transformer_causal, name=name)(x, mask, train)
-    y, _ = recurrent.RecurrentStack(self.temporal, spec.layers, name=name)(x, mask)
+          dropout=self.transformer_dropout, causal=self.transformer_causal, streaming=self.streaming,
+          window=self.transformer_window, name=name)(x, mask, train)
+    y, _ = recurrent.RecurrentStack(self.temporal, spec.layers, streaming=self.streaming, name=name)(x, mask)
     return y
 
   @nn.compact
@@ -364,7 +408,8 @@ class Estimator(nn.Module):
     if self.fusion == 'mfn':
       y, _ = mfn_lib.MFN(layers=tuple(s.layers for s in self.streams), d_attention=self.mfn_d_attention,
                          d_mem=self.mfn_d_mem, hidden=self.mfn_hidden, dropout=self.mfn_dropout,
-                         gates_see_memory=self.mfn_gates_see_memory, name='mfn')(feats, mask, train)
+                         gates_see_memory=self.mfn_gates_see_memory, streaming=self.streaming,
+                         name='mfn')(feats, mask, train)
     else:
       y = jnp.concatenate([self._temporal(s, f, mask, train) for s, f in zip(self.streams, feats)], axis=-1)
     for i, width in enumerate(self.head):

@@ -70,9 +70,8 @@ def backbone_variables(model_cfg, modality: str, module, in_channels: int, image
   """
   path = weights_path(model_cfg, modality)
   if path:
-    bb = model_cfg.backbone
-    variables = convert.load_converted(path, depth=int(bb.depth), variant=bb.variant,
-                                       width=int(bb.width))
+    depth, variant, width = estimator.backbone_architecture(model_cfg, modality)
+    variables = convert.load_converted(path, depth=depth, variant=variant, width=width)
     if variables['params']['conv1']['kernel'].shape[2] != in_channels:
       variables = convert.inflate_conv1(variables, in_channels)
     return variables, _weights_identity(path)

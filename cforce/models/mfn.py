@@ -18,6 +18,10 @@ attention network (DMAN). With zero initial states, at every real step t:
 
 The streams' LSTMs do not read the memory, so they run first over the whole sequence; DMAN and the
 proposal depend only on cell states and run over all steps at once; only the gated memory is scanned.
+
+Streaming (`streaming=True`): the LSTMs' carries, the last cell states c_{t-1} and the memory u live in
+the `carry` collection (see `cforce.models.recurrent`), so steps fed one at a time (every step real)
+compute what the whole sequence computes.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ class MFN(nn.Module):
   hidden: int = 32
   dropout: float = 0.0
   gates_see_memory: bool = True
+  streaming: bool = False
 
   @nn.compact
   def __call__(self, xs: Sequence[Array], mask: Array, train: bool = False) -> tuple[Array, Array]:
@@ -102,13 +107,22 @@ class MFN(nn.Module):
     hs, cs, h_final = [], [], []
     for i, (x, sizes) in enumerate(zip(xs, self.layers)):
       if len(sizes) > 1:
-        x, _ = recurrent.RecurrentStack('lstm', tuple(sizes[:-1]), name=f'lower_{i}')(x, mask)
-      (_, h_last), h, c = recurrent.LSTMLayer(sizes[-1], return_cells=True, name=f'lstm_{i}')(x, mask)
+        x, _ = recurrent.RecurrentStack('lstm', tuple(sizes[:-1]), streaming=self.streaming,
+                                        name=f'lower_{i}')(x, mask)
+      (_, h_last), h, c = recurrent.LSTMLayer(sizes[-1], return_cells=True, streaming=self.streaming,
+                                              name=f'lstm_{i}')(x, mask)
       hs.append(h)
       cs.append(c)
       h_final.append(h_last)
     c_t = jnp.concatenate(cs, axis=-1)
-    c_prev = jnp.pad(c_t[:, :-1], ((0, 0), (1, 0), (0, 0)))
+    b = c_t.shape[0]
+    u0 = jnp.zeros((b, self.d_mem), c_t.dtype)
+    c_before = jnp.zeros((b, c_t.shape[-1]), c_t.dtype)
+    if self.streaming:
+      held_c = self.variable('carry', 'c_prev', lambda: c_before)
+      held_u = self.variable('carry', 'u', lambda: u0)
+      c_before, u0 = held_c.value, held_u.value
+    c_prev = jnp.concatenate([c_before[:, None], c_t[:, :-1]], axis=1)
     c_star = jnp.concatenate([c_prev, c_t], axis=-1)
     deterministic = not train
     a = jax.nn.softmax(_MLP(self.d_attention, c_star.shape[-1], self.dropout, deterministic, name='dman')(c_star),
@@ -117,9 +131,11 @@ class MFN(nn.Module):
     u_tilde = jnp.tanh(_MLP(self.hidden, self.d_mem, self.dropout, deterministic, name='proposal')(c_hat))
     scan = nn.scan(_GatedMemoryStep, variable_broadcast='params', split_rngs={'params': False, 'dropout': True},
                    in_axes=1, out_axes=1)
-    u0 = jnp.zeros(c_t.shape[:1] + (self.d_mem,), c_t.dtype)
     u_final, u = scan(self.hidden, self.d_mem, self.dropout, self.gates_see_memory, deterministic,
                       name='memory')(u0, (c_hat, u_tilde, mask))
+    if self.streaming and not self.is_initializing():
+      held_c.value = jnp.where(mask[:, -1:], c_t[:, -1], c_before)
+      held_u.value = u_final
     per_step = jnp.concatenate(hs + [jnp.where(mask[..., None], u, 0.0)], axis=-1)
     final = jnp.concatenate(h_final + [u_final], axis=-1)
     return per_step, final

@@ -10,6 +10,11 @@ i, f, g, o; GRU gates z, r, n with `reset_after=True` and a (2, 3H) bias), so Ke
 loaded by a plain copy and Keras is an independent reference in the tests. Initialisers also follow
 Keras: Glorot-uniform input kernel, orthogonal recurrent kernel, zero bias with the LSTM forget-gate
 bias at 1.
+
+Streaming (`streaming=True`, for `cforce.stream`): each layer starts from the carry held in the
+`carry` variable collection (zeros after `init`) and, when applied with `mutable=['carry']`, leaves
+its final carry there, so a sequence fed one step at a time computes exactly what the whole sequence
+fed at once computes.
 """
 
 from __future__ import annotations
@@ -85,6 +90,11 @@ class _GRUStep(nn.Module):
     return h, _where(m, h, jnp.zeros_like(h))
 
 
+def _carried(module: nn.Module, names: Sequence[str], initial: tuple[Array, ...]):
+  """The streaming carry variables `names` of `module` (initialised to `initial`)."""
+  return tuple(module.variable('carry', n, lambda v=v: v) for n, v in zip(names, initial))
+
+
 def _scan(step_cls: type[nn.Module]):
   return nn.scan(step_cls, variable_broadcast='params', split_rngs={'params': False}, in_axes=1, out_axes=1)
 
@@ -99,6 +109,7 @@ class LSTMLayer(nn.Module):
 
   features: int
   return_cells: bool = False
+  streaming: bool = False
 
   @nn.compact
   def __call__(self, x: Array, mask: Array):
@@ -111,7 +122,14 @@ class LSTMLayer(nn.Module):
     zx = nn.Dense(4 * self.features, kernel_init=nn.initializers.glorot_uniform(), bias_init=_lstm_bias_init,
                   name='input')(x)
     zeros = jnp.zeros(x.shape[:1] + (self.features,), zx.dtype)
-    carry, (h, c) = _scan(_LSTMStep)(self.features, name='recurrence')((zeros, zeros), (zx, mask))
+    initial = (zeros, zeros)
+    if self.streaming:
+      held = _carried(self, ('c', 'h'), initial)
+      initial = tuple(v.value for v in held)
+    carry, (h, c) = _scan(_LSTMStep)(self.features, name='recurrence')(initial, (zx, mask))
+    if self.streaming and not self.is_initializing():
+      for v, value in zip(held, carry):
+        v.value = value
     if self.return_cells:
       return carry, h, c
     return carry, h
@@ -125,13 +143,20 @@ class GRULayer(nn.Module):
   """
 
   features: int
+  streaming: bool = False
 
   @nn.compact
   def __call__(self, x: Array, mask: Array):
     """x (B, T, D) float32, mask (B, T) bool. Returns (final h (B, H), h (B, T, H) zero at padded steps)."""
     zx = nn.Dense(3 * self.features, kernel_init=nn.initializers.glorot_uniform(), name='input')(x)
-    zeros = jnp.zeros(x.shape[:1] + (self.features,), zx.dtype)
-    return _scan(_GRUStep)(self.features, name='recurrence')(zeros, (zx, mask))
+    initial = jnp.zeros(x.shape[:1] + (self.features,), zx.dtype)
+    if self.streaming:
+      (held,) = _carried(self, ('h',), (initial,))
+      initial = held.value
+    final, h = _scan(_GRUStep)(self.features, name='recurrence')(initial, (zx, mask))
+    if self.streaming and not self.is_initializing():
+      held.value = final
+    return final, h
 
 
 class RecurrentStack(nn.Module):
@@ -144,6 +169,7 @@ class RecurrentStack(nn.Module):
 
   kind: str
   features: Sequence[int]
+  streaming: bool = False
 
   @nn.compact
   def __call__(self, x: Array, mask: Array) -> tuple[Array, tuple[Carry, ...]]:
@@ -157,6 +183,6 @@ class RecurrentStack(nn.Module):
     layer_cls = LSTMLayer if self.kind == 'lstm' else GRULayer
     carries = []
     for i, n_h in enumerate(self.features):
-      carry, x = layer_cls(n_h, name=f'layer_{i}')(x, mask)
+      carry, x = layer_cls(n_h, streaming=self.streaming, name=f'layer_{i}')(x, mask)
       carries.append(carry)
     return x, tuple(carries)

@@ -50,3 +50,27 @@ def causal_history(x, xp=np):
   cols += [x - running_max, x - running_min, x - first]
   return xp.concatenate(cols, axis=-1)
 
+
+
+def initial_state(batch: int, num_features: int) -> dict[str, jax.Array]:
+  """The state of `step` before a sequence's first frame, for (batch, num_features) signals."""
+  zeros = jax.numpy.zeros((batch, num_features), jax.numpy.float32)
+  return {'first': zeros, 'past': jax.numpy.zeros((batch, len(LAGS), num_features), jax.numpy.float32),
+          'max': zeros, 'min': zeros, 'seen': jax.numpy.zeros((batch,), jax.numpy.bool_)}
+
+
+def step(state: dict[str, jax.Array], x: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
+  """One frame of `causal_history`: (state, x (B, F)) -> (new state, (B, 7F)), equal to row t of
+  `causal_history` of the whole sequence when fed its frames 0…t in order (state from `initial_state`).
+  """
+  jnp = jax.numpy
+  seen = state['seen'][:, None]
+  first = jnp.where(seen, state['first'], x)
+  past = jnp.where(seen[..., None], state['past'], x[:, None, :])  # the first frame stands in
+  running_max = jnp.where(seen, jnp.maximum(state['max'], x), x)
+  running_min = jnp.where(seen, jnp.minimum(state['min'], x), x)
+  cols = [x] + [x - past[:, k] for k in range(len(LAGS))] + [x - running_max, x - running_min, x - first]
+  new_past = jnp.concatenate([x[:, None, :], past[:, :-1]], axis=1)
+  new = {'first': first, 'past': new_past, 'max': running_max, 'min': running_min,
+         'seen': jnp.ones_like(state['seen'])}
+  return new, jnp.concatenate(cols, axis=-1)

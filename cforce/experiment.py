@@ -1,0 +1,273 @@
+"""Experiment assembly: from a config to the dataset, its split, the model, a run's restored variables
+and the predict function — what `cforce.train`, `cforce.evaluate`, `cforce.sweep` and
+`cforce.stream` share, so that none of those entry points imports another.
+
+  resolve_config(config)            derived paths filled in, the fields the trainer reads checked
+  load_data(config) -> Data         the prepared dataset (simulated and prepared on demand), its split
+                                    and, for a frozen backbone, the cached features
+  data_statistics(data, config)     the standardisation statistics of the training split
+  batches_of(data, indices, config) padded batches (shuffled for a training epoch)
+  build_model(config)               the estimator of config.model
+  restore_variables(workdir, ...)   a checkpoint's variables, checked against the model's tree
+  make_predict(model, config)       predict(variables, batch) -> (B, T, 2) force
+  predict_sequences(...)            per-sequence predictions of a split
+  parse_config_flags(...)           absl `--config` flags, every failure one line
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import sys
+from typing import Any, Callable, Mapping, Sequence
+
+from absl import flags
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from cforce import checkpoint as ckpt_lib
+from cforce import losses
+from cforce import metrics as metrics_lib
+from cforce import prepare as prepare_lib
+from cforce.data import dataset
+from cforce.data import pipeline
+from cforce.data import recording
+from cforce.data import sim
+from cforce.errors import ConfigError
+from cforce.models import estimator
+from cforce.models import features as features_lib
+from cforce.models import resnet
+
+Batch = dict[str, np.ndarray]
+State = dict[str, Any]
+
+
+def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A copy with derived paths filled in (absolute) and the fields the trainer reads checked.
+
+  Empty data.raw_dir / data.dir / data.features_dir get their defaults (see cforce.configs).
+  Raises ConfigError naming the first bad field.
+  """
+  c = ml_collections.ConfigDict(config.to_dict())
+  d = c.data
+  tag = f'{d.sim_preset}-seed{d.sim_seed}' + (f'-n{d.sim_num_sequences}' if d.sim_num_sequences else '')
+  if not d.raw_dir:
+    d.raw_dir = os.path.join('data', 'raw', tag)
+  if not d.dir:
+    d.dir = os.path.join('data', 'prepared', f'{tag}-s{d.image_size}')
+  if not d.features_dir:
+    d.features_dir = os.path.join(d.dir, 'features')
+  for k in ('raw_dir', 'dir', 'features_dir'):
+    d[k] = os.path.abspath(d[k])
+  checks = [
+      ('model.name', c.model.name in estimator.NETWORKS, f'one of {", ".join(estimator.NETWORKS)}'),
+      ('loss.kind', c.loss.kind in losses.KINDS, f'one of {losses.KINDS}'),
+      ('data.split', d.split in ('paper', 'kfold'), "'paper' or 'kfold'"),
+      ('train.batch_size', c.train.batch_size >= 1, '≥ 1'),
+      ('train.epochs', c.train.epochs >= 1, '≥ 1'),
+      ('optim.learning_rate', c.optim.learning_rate > 0, '> 0'),
+      ('data.flow_stack', d.flow_stack >= 1, '≥ 1'),
+  ]
+  for field, ok, want in checks:
+    if not ok:
+      raise ConfigError(f'{field}: must be {want}')
+  return c
+
+
+def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
+  """The prepared dataset at data.dir, built on demand.
+
+  When data.dir holds no complete dataset: simulate recordings into data.raw_dir (if that holds
+  none) with the `sim_preset`, `sim_seed` and `sim_num_sequences` of the config, then prepare them at
+  `image_size` with `flow_stack`, TV-L1 at `flow_scale` of the frame resolution.
+  """
+  out = pathlib.Path(data_cfg.dir)
+  if dataset.is_complete(out):
+    return out
+  raw = pathlib.Path(data_cfg.raw_dir)
+  if not (raw.is_dir() and recording.list_recordings(raw)):
+    print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
+          f'(seed {data_cfg.sim_seed}) there', file=sys.stderr, flush=True)
+    sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset)
+  print(f'cforce: preparing {raw} into {out} (image size {data_cfg.image_size})', file=sys.stderr,
+        flush=True)
+  prepare_lib.prepare(raw, out, image_size=data_cfg.image_size, flow_stack=data_cfg.flow_stack,
+                  flow_scale=data_cfg.flow_scale, tvl1_params=dict(data_cfg.get('tvl1', {})))
+  return out
+
+
+@dataclasses.dataclass
+class Data:
+  """A dataset ready for batching.
+
+  items: per-sequence model inputs (`pipeline.sequence_inputs`): cached features when the backbone is
+    frozen, else the examples themselves with `prepare` turning one into inputs per batch.
+  """
+  examples: list[dict[str, Any]]
+  split: pipeline.Split
+  items: Sequence[Mapping[str, np.ndarray]]
+  prepare: Callable[[Mapping[str, np.ndarray]], dict[str, np.ndarray]] | None
+  info: dict[str, Any]
+
+  @property
+  def lengths(self) -> list[int]:
+    return [int(e['length']) for e in self.examples]
+
+
+def load_data(config: ml_collections.ConfigDict) -> Data:
+  """Reads (building if needed) the dataset, splits it and, for a frozen backbone, its features."""
+  data_dir = ensure_dataset(config.data)
+  examples = dataset.read_all(data_dir)
+  info = dataset.dataset_info(data_dir)
+  split = pipeline.make_split(examples, config.data, config.seed)
+  mods = tuple(config.model.modalities)
+  geometry = bool(config.model.get('use_geometry', False))
+  if config.model.backbone.frozen:
+    feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
+                                     flow_stack=config.data.flow_stack,
+                                     cache_dir=config.data.features_dir, seed=config.seed)
+    items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry)
+             for i, e in enumerate(examples)]
+    return Data(examples, split, items, None, info)
+
+  def prepare(example):
+    return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry)
+
+  return Data(examples, split, examples, prepare, info)
+
+
+def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
+  """The estimator's `stats` collection from the training split (None when model.standardize is off):
+  tip angle and force always, cached features of a frozen backbone per modality, the shape moments
+  (model.use_geometry) and their history (model.geometry_history). `init_state` keeps the ones the
+  model reads."""
+  if not config.model.get('standardize', False):
+    return None
+  model_cfg = config.model
+  keys = tuple(model_cfg.modalities) if model_cfg.backbone.frozen else ()
+  geometry = bool(model_cfg.get('use_geometry', False))
+  if geometry:
+    keys += ('geometry',)
+  history_of = ()
+  if model_cfg.get('geometry_history', False):
+    history_of = ('geometry',) * geometry + ('angle',) * bool(model_cfg.use_angle)
+  items = data.items
+  if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
+    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry) for i in data.split.train}
+  return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
+
+
+def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None):
+  """Padded batches of `indices`: shuffled (and length-bucketed) for a training epoch when `epoch`
+  is given, in order otherwise. In a training epoch with train.window = W > 0 every sequence is cut
+  to a random window of W consecutive frames (`pipeline.random_windows`)."""
+  prepare = data.prepare
+  if epoch is None:
+    order = [list(indices[s:s + config.train.batch_size])
+             for s in range(0, len(indices), config.train.batch_size)]
+  else:
+    order = pipeline.epoch_batches(indices, config.train.batch_size, seed=config.seed, epoch=epoch,
+                                   lengths=data.lengths, bucket_batches=config.data.bucket_batches)
+    window = int(config.train.get('window', 0))
+    if window > 0:
+      prepare = pipeline.random_windows(window, seed=config.seed, epoch=epoch, prepare=data.prepare)
+  return order, pipeline.iterate_batches(data.items, order, config.train.batch_size,
+                                         config.data.pad_multiple, prepare)
+
+
+def build_model(config):
+  return estimator.build(config.model)
+
+
+def model_inputs(batch: Mapping[str, jnp.ndarray], model_cfg) -> dict[str, jnp.ndarray]:
+  """The estimator's `inputs` from a batch: features as they are, uint8 images normalised."""
+  out = {'angle': batch['angle']}
+  if 'geometry' in batch:
+    out['geometry'] = batch['geometry']
+  for m in model_cfg.modalities:
+    x = batch[m]
+    if not model_cfg.backbone.frozen:
+      kind = model_cfg.backbone.normalization_shape if m == 'shape' else model_cfg.backbone.normalization_flow
+      x = resnet.normalize(x, kind)
+    out[m] = x
+  return out
+
+
+def make_predict(model, config):
+  """`predict(variables, batch) -> (B, T, 2)` force, un-jitted."""
+  model_cfg = config.model
+
+  def predict(variables, batch):
+    return model.apply(variables, model_inputs(batch, model_cfg), batch['mask'], train=False)
+
+  return predict
+
+
+def variables_of(state: State) -> dict:
+  return {'params': state['params'], **state.get('model_state', {})}
+
+
+def predict_sequences(predict_fn, variables, data: Data, indices: Sequence[int], config) -> list[np.ndarray]:
+  """(T_i, 2) predicted force of each sequence in `indices`, in that order (jitted `predict_fn`)."""
+  order, it = batches_of(data, indices, config)
+  out = []
+  for idx, batch in zip(order, it):
+    pred = np.asarray(predict_fn(variables, batch))
+    out.extend(pred[b, :data.lengths[i]] for b, i in enumerate(idx))
+  return out
+
+
+def split_metrics(preds: Sequence[np.ndarray], data: Data, indices: Sequence[int]) -> dict:
+  target = np.concatenate([data.examples[i]['force'] for i in indices])
+  return metrics_lib.error_metrics(np.concatenate(preds), target)
+
+
+def restore_variables(workdir: str | os.PathLike, config, model, batch,
+                      checkpoint: str | int = 'best') -> tuple[dict, int]:
+  """The model variables of a run's checkpoint, checked against the model's parameter tree."""
+  ckpts = ckpt_lib.Checkpoints(workdir, keep=config.train.keep_checkpoints)
+  try:
+    raw, step = ckpts.restore_raw(checkpoint)
+  finally:
+    ckpts.close()
+  expected = jax.eval_shape(
+      lambda: model.init({'params': jax.random.PRNGKey(0), 'dropout': jax.random.PRNGKey(1)},
+                         model_inputs(batch, config.model), batch['mask'], train=False))
+  ckpt_lib.check_same_tree(raw['params'], expected['params'], f'{workdir}/checkpoints ({checkpoint})')
+  return {'params': raw['params'], **raw.get('model_state', {})}, step
+
+
+def enable_compilation_cache() -> None:
+  """Persists XLA compilations (`$CFORCE_JAX_CACHE`, default ~/.cache/cforce/jax): a resumed run,
+  `cforce.evaluate` and a sweep's sequential baseline then reuse the train run's compiled steps
+  instead of compiling the recurrent networks again (tens of seconds each on a small CPU)."""
+  path = os.environ.get('CFORCE_JAX_CACHE') or os.path.join(os.path.expanduser('~'), '.cache', 'cforce', 'jax')
+  jax.config.update('jax_compilation_cache_dir', path)
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
+
+
+def parse_config_flags(argv: Sequence[str], flag_values, config_holder) -> ml_collections.ConfigDict:
+  """Parses absl flags with a `config_flags` config flag; every failure is one ConfigError line."""
+  try:
+    flag_values(list(argv))
+  except flags.Error as e:
+    raise ConfigError(str(e).splitlines()[0]) from None
+  except (AttributeError, KeyError) as e:
+    # ml_collections reports an unknown `--config.a.b` field as AttributeError/KeyError with a
+    # multi-line "did you mean" message; name the flag instead.
+    text = str(e).strip('\'"').replace('\\n', '\n').replace("\\'", "'")
+    field = text.splitlines()[0].strip('\'"')
+    bad = [a.split('=')[0] for a in argv if a.startswith('--config.') and
+           a.split('=')[0].split('.')[-1] == field]
+    hint = ''.join(f' ({line.strip()})' for line in text.splitlines()[1:2])
+    raise ConfigError(f'{bad[0] if bad else field}: no such config field{hint}') from None
+  config = config_holder.value
+  if type(config).__name__ == '_ErrorConfig':
+    raise ConfigError(f'--config: {str(object.__getattribute__(config, "_error")).splitlines()[0]}')
+  if config is None:
+    raise ConfigError('--config: required (an experiments/*.py file)')
+  return config
+

@@ -1,0 +1,290 @@
+"""Training of the Table-III force estimators, as library functions (`cforce.train` is the command).
+
+  train(config, workdir) -> (state, data)   one run, resuming from DIR's latest checkpoint
+  train_and_evaluate(config, workdir)       train, then evaluate the best checkpoint on the test split
+  train_folds(config, workdir)              every cross-validation fold, mean ± std in DIR/cv.json
+
+and their parts: the optimizer (`schedule`, `make_optimizer`), the run's length (`duration`), the state
+before the first step (`init_state`, `load_backbone_weights`) and the jitted step (`make_train_step`).
+The run directory's layout is in `cforce.train`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
+from cforce import checkpoint as ckpt_lib
+from cforce import evaluation
+from cforce import experiment
+from cforce import losses
+from cforce.errors import CforceError, ConfigError
+from cforce.io import atomic_write_text
+from cforce.models import estimator
+from cforce.models import features as features_lib
+
+Batch = experiment.Batch
+State = experiment.State
+
+
+class NonFiniteLossError(CforceError):
+  """The training loss became NaN or infinite."""
+
+
+def schedule(config, total_steps: int) -> optax.Schedule:
+  """The learning rate per step: optim.schedule 'constant' (the paper's), or 'warmup_cosine' — linear
+  warm-up from 0 over optim.warmup_steps, then a cosine decay to 0 at `total_steps`."""
+  o = config.optim
+  lr = float(o.learning_rate)
+  if o.get('schedule', 'constant') == 'constant':
+    return optax.constant_schedule(lr)
+  warmup = int(min(o.get('warmup_steps', 0), max(total_steps - 1, 0)))
+  return optax.warmup_cosine_decay_schedule(0.0, lr, warmup_steps=warmup,
+                                            decay_steps=max(total_steps, warmup + 1), end_value=0.0)
+
+
+def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
+  """Adam (AdamW with optim.weight_decay > 0) on `schedule`, after clipping the gradient's global norm
+  at optim.clip_norm (0 = no clipping)."""
+  o = config.optim
+  lr = schedule(config, total_steps)
+  wd = float(o.get('weight_decay', 0.0))
+  opt = (optax.adamw(lr, b1=o.b1, b2=o.b2, weight_decay=wd) if wd > 0
+         else optax.adam(lr, b1=o.b1, b2=o.b2))
+  clip = float(o.get('clip_norm', 0.0))
+  return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
+
+
+def duration(config, num_train: int) -> tuple[int, int]:
+  """(epochs, steps per epoch) of a run over `num_train` training sequences: train.steps when it is
+  set (rounded up to whole epochs), else train.epochs."""
+  per_epoch = -(-num_train // config.train.batch_size)
+  steps = int(config.train.get('steps', 0))
+  epochs = -(-steps // per_epoch) if steps > 0 else int(config.train.epochs)
+  return epochs, per_epoch
+
+
+def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
+               stats: Mapping[str, np.ndarray] | None = None) -> State:
+  """The training state before the first step, a pure function of config.seed (and `stats`).
+
+  {'params', 'opt_state', 'step', 'epoch', 'epoch_logged', 'best_val', 'bad_epochs', 'stopped', 'rng'} plus
+  'model_state': the estimator's `stats` collection (`stats`, e.g. from `data_statistics`, replacing
+  its identity initialisation; entries the model does not read, such as the tip angle's for a
+  flow-only network, are left out) and BatchNorm statistics when the model has any.
+  """
+  key = jax.random.PRNGKey(config.seed)
+  k_params, k_dropout = jax.random.split(jax.random.fold_in(key, 0))
+  # Jitted: an eager init of the scanned recurrent stacks runs op by op and takes far longer.
+  init = jax.jit(lambda rngs, b: model.init(rngs, experiment.model_inputs(b, config.model), b['mask'], train=False))
+  variables = init({'params': k_params, 'dropout': k_dropout}, batch)
+  variables = dict(variables)
+  params = variables.pop('params')
+  if stats is not None:
+    stats = {k: v for k, v in stats.items() if k in variables.get('stats', {})}
+    ckpt_lib.check_same_tree(stats, variables.get('stats', {}), 'input statistics')
+    variables['stats'] = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
+  if not config.model.backbone.frozen:
+    params, variables = load_backbone_weights(config, params, variables)
+  state = {
+      'params': params, 'opt_state': tx.init(params), 'step': jnp.int32(0), 'epoch': jnp.int32(0),
+      'best_val': jnp.float32(np.inf), 'bad_epochs': jnp.int32(0), 'stopped': jnp.int32(0),
+      'epoch_logged': jnp.int32(0),
+      'rng': jax.random.fold_in(key, 1),
+  }
+  if variables:
+    state['model_state'] = variables
+  return state
+
+
+def load_backbone_weights(config, params: dict, model_state: dict) -> tuple[dict, dict]:
+  """Fine-tuning: each stream's pretrained backbone variables put under `{modality}_backbone` of the
+  estimator's params and batch_stats (left randomly initialised, with a loud warning, without weights).
+  """
+  params, model_state = dict(params), dict(model_state)
+  for m in config.model.modalities:
+    module = estimator.backbone(config.model, m)
+    if not features_lib.weights_path(config.model, m):
+      features_lib.warn_random_init(m, config.seed)
+      continue  # the estimator's own random initialisation stays
+    variables, _ = features_lib.backbone_variables(config.model, m, module, module.in_channels, 0, config.seed)
+    name = f'{m}_backbone'
+    ckpt_lib.check_same_tree(variables['params'], params[name], f'model.backbone weights for {m}')
+    params[name] = jax.tree_util.tree_map(jnp.asarray, variables['params'])
+    if 'batch_stats' in variables:
+      stats = dict(model_state.get('batch_stats', {}))
+      stats[name] = jax.tree_util.tree_map(jnp.asarray, variables['batch_stats'])
+      model_state['batch_stats'] = stats
+  return params, model_state
+
+
+def make_train_step(model, tx: optax.GradientTransformation, config):
+  """`step(state, batch, alpha, beta) -> (state, loss)`, un-jitted (jit it, or vmap then jit it).
+
+  alpha and beta are traced scalars so one compiled step serves a whole α/β grid.
+  """
+  kind = config.loss.kind
+  model_cfg = config.model
+
+  def step(state: State, batch: Batch, alpha, beta):
+    dropout_key = jax.random.fold_in(state['rng'], state['step'])
+    model_state = state.get('model_state', {})
+    inputs = experiment.model_inputs(batch, model_cfg)
+
+    def loss_fn(params):
+      variables = {'params': params, **model_state}
+      if model_state:
+        pred, new_ms = model.apply(variables, inputs, batch['mask'], train=True,
+                                   rngs={'dropout': dropout_key}, mutable=list(model_state))
+      else:
+        pred, new_ms = model.apply(variables, inputs, batch['mask'], train=True,
+                                   rngs={'dropout': dropout_key}), {}
+      loss = losses.force_loss(pred, batch['force'], batch['mask'], kind=kind, alpha=alpha, beta=beta)
+      return loss, new_ms
+
+    (loss, new_ms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state['params'])
+    updates, opt_state = tx.update(grads, state['opt_state'], state['params'])
+    new = dict(state, params=optax.apply_updates(state['params'], updates), opt_state=opt_state,
+               step=state['step'] + 1)
+    if model_state:
+      new['model_state'] = dict(new_ms)
+    return new, loss
+
+  return step
+
+
+def _log(workdir: pathlib.Path, writer, record: dict) -> None:
+  with open(workdir / 'metrics.jsonl', 'a') as f:
+    f.write(json.dumps(record) + '\n')
+  for k, v in record.items():
+    if k not in ('epoch', 'step') and isinstance(v, (int, float)) and math.isfinite(v):
+      writer.add_scalar(k, v, record['step'])
+  writer.flush()
+
+
+def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
+          data: experiment.Data | None = None) -> tuple[State, experiment.Data]:
+  """Trains (or resumes) one run; returns the final state and the data it used."""
+  workdir = pathlib.Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  ckpt_lib.save_config(workdir, config)
+  data = data or experiment.load_data(config)
+  if not data.split.train:
+    raise ConfigError(f'{config.data.dir}: the {config.data.split} split leaves no training sequence')
+  epochs, steps_per_epoch = duration(config, len(data.split.train))
+  model, tx = experiment.build_model(config), make_optimizer(config, epochs * steps_per_epoch)
+  _, first = experiment.batches_of(data, data.split.train[:1], config)
+  state = init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  ckpts = ckpt_lib.Checkpoints(workdir, keep=config.train.keep_checkpoints)
+  if ckpts.latest_step() is not None:
+    state, step = ckpts.restore(state, 'latest')
+    print(f'cforce: resuming {workdir} from step {step} (epoch {int(state["epoch"])})', file=sys.stderr)
+
+  step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0)
+  predict_fn = jax.jit(experiment.make_predict(model, config))
+  alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
+  patience = config.train.early_stopping_patience
+  every = max(1, int(config.train.get('eval_every', 1)))
+  writer = SummaryWriter(str(workdir / 'tensorboard'))
+  bar = tqdm(total=steps_per_epoch * epochs, initial=int(state['step']), unit='step',
+             desc=config.model.name, file=sys.stderr, dynamic_ncols=True)
+  total_count = None
+  try:
+    for epoch in range(int(state['epoch']), epochs):
+      if int(state['stopped']):
+        break
+      if total_count is None:  # the first epoch since the last log line
+        t0, total_count = time.time(), [0.0, 0]
+      for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch)[1]:
+        state, loss = step_fn(state, batch, alpha, beta)
+        loss = float(loss)
+        if not math.isfinite(loss):
+          last = ckpts.latest_step()
+          kept = f'the last good checkpoint is step {last}' if last is not None else 'no checkpoint was written'
+          raise NonFiniteLossError(f'{workdir}: training loss is {loss} at step {int(state["step"])} '
+                                   f'(epoch {epoch + 1}); stopped, {kept}')
+        total_count[0] += loss
+        total_count[1] += 1
+        bar.update(1)
+        bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
+      state['epoch'] = jnp.int32(epoch + 1)
+      if (epoch + 1) % every and epoch + 1 < epochs:
+        continue  # validation, checkpoint and log line every `every` epochs and after the last
+      since = epoch + 1 - int(state['epoch_logged'])
+      record = {'epoch': epoch + 1, 'step': int(state['step']),
+                'train_loss': total_count[0] / max(total_count[1], 1)}
+      total_count = None
+      variables = experiment.variables_of(state)
+      if config.train.get('log_train_mae', True):
+        record['train_mae'] = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.train,
+                                                              config), data, data.split.train)['mae']
+      if data.split.val:
+        vm = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.val, config),
+                           data, data.split.val)
+        record.update(val_mae=vm['mae'], val_mse=vm['mse'], val_rmse=vm['rmse'])
+        val = vm['mae']
+      else:  # no validation sequences: the latest epoch is the best one
+        val = -float(epoch)
+      improved = val < float(state['best_val'])
+      state['best_val'] = jnp.float32(min(val, float(state['best_val'])))
+      state['bad_epochs'] = jnp.int32(0 if improved else int(state['bad_epochs']) + since)
+      state['stopped'] = jnp.int32(bool(patience) and int(state['bad_epochs']) >= patience)
+      state['epoch_logged'] = jnp.int32(epoch + 1)
+      record['time_s'] = time.time() - t0
+      ckpts.save(int(state['step']), state, metrics={'val_mae': float(val)}, is_best=improved)
+      _log(workdir, writer, record)
+      bar.set_postfix(epoch=epoch + 1, loss=f'{record["train_loss"]:.4f}',
+                      val_mae=f'{record.get("val_mae", float("nan")):.4f}')
+      if int(state['stopped']):
+        print(f'cforce: early stopping after epoch {epoch + 1} (no val MAE improvement in {patience})',
+              file=sys.stderr)
+  finally:
+    bar.close()
+    writer.close()
+    ckpts.close()
+  return state, data
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+  """Trains one run (resuming when DIR has checkpoints) and evaluates its best checkpoint on the test
+  split (when train.evaluate). Returns {'workdir', 'step', 'epochs', 'best_val_mae', 'test': metrics}."""
+  config = experiment.resolve_config(config)
+  state, data = train(config, workdir)
+  out = {'workdir': str(workdir), 'step': int(state['step']), 'epochs': int(state['epoch']),
+         'best_val_mae': float(state['best_val'])}
+  if config.train.evaluate:
+    out['test'] = evaluation.evaluate(workdir, checkpoint='best', split='test', data=data)
+  return out
+
+
+def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+  """Cross-validation: every fold of data.num_folds trained in DIR/fold<k>; mean ± std in DIR/cv.json."""
+  workdir = pathlib.Path(workdir)
+  rows = []
+  for k in range(config.data.num_folds):
+    c = ml_collections.ConfigDict(config.to_dict())
+    c.data.split, c.data.fold, c.train.evaluate = 'kfold', k, True
+    res = train_and_evaluate(c, workdir / f'fold{k}')
+    t = res['test']
+    rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
+                 **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']}})
+  summary = {'folds': rows}
+  for m in [k for k in rows[0] if k != 'fold']:
+    v = np.array([r[m] for r in rows])
+    summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+  atomic_write_text(workdir / 'cv.json', json.dumps(summary, indent=2) + '\n')
+  return summary
+
