@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import ast
 import contextlib
-import functools
 import hashlib
 import inspect
 import json
@@ -52,6 +51,7 @@ from cforce.data import dataset
 from cforce.data import recording as recording_lib
 from cforce.errors import ConfigError, cli_main
 from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
+from cforce.preprocess import frames as frames_lib
 
 # Bumped whenever the meaning of a prepared example changes, so older caches are not reused.
 FORMAT = 1
@@ -126,20 +126,15 @@ def fingerprint(rec_dir: pathlib.Path) -> str:
 # One recording.
 
 
-_vibe_init = jax.jit(vibe.init, static_argnames=("radius", "subsampling", "num_samples",
-                                                  "min_matches"))
-_vibe_step = jax.jit(vibe.step)
-
-
 def _vibe_masks(key: jax.Array, frames: np.ndarray, background: np.ndarray | None,
                 params: Mapping[str, Any]) -> np.ndarray:
   """(T, H, W) bool ViBe foreground, one jitted step per frame (compiled once per frame size, where a
   `lax.scan` over the sequence would compile once per length)."""
   init_key, step_key = jax.random.split(key)
-  state = _vibe_init(init_key, frames[0] if background is None else background, **params)
+  state = frames_lib.vibe_init(init_key, frames[0] if background is None else background, **params)
   masks = []
   for frame, k in zip(frames, jax.random.split(step_key, frames.shape[0])):
-    state, mask = _vibe_step(state, frame, k)
+    state, mask = frames_lib.vibe_step(state, frame, k)
     masks.append(mask)
   return np.stack([np.asarray(m) for m in masks])
 
@@ -176,22 +171,6 @@ def _shape_images(frames: np.ndarray, masks: np.ndarray, size: int,
   return np.stack([np.asarray(i) for i in images]), box
 
 
-@functools.partial(jax.jit, static_argnames=("size", "bound", "method", "antialias"))
-def _crop_encode(flow: jax.Array, box: jax.Array, size: int, bound: float, method: str,
-                 antialias: bool) -> jax.Array:
-  return flow_encoding.encode(
-      flow_encoding.crop_resize(flow, box, (size, size), method=method, antialias=antialias), bound)
-
-
-@functools.partial(jax.jit, static_argnames=("size",))
-def _flow_gray(frame: jax.Array, size: tuple[int, int]) -> jax.Array:
-  """(H, W, 3) uint8 RGB -> (h, w) float32 gray in [0, 255], antialiased bilinear when resized."""
-  gray = tvl1.rgb_to_gray(frame)
-  if gray.shape == size:
-    return gray
-  return jax.image.resize(gray, size, method="linear", antialias=True)
-
-
 def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
                     progress: tqdm.tqdm | None = None) -> tuple[dict[str, Any], dict[str, int]]:
   """The prepared example of one recording (keys and dtypes of cforce.data.dataset).
@@ -217,21 +196,17 @@ def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
 
   # Flow from t-1 to t on gray frames, optionally at reduced resolution; the crop window of the shape
   # image in full-resolution px maps to the flow grid by the same factors.
-  fh, fw = height, width
-  if params["flow_scale"] < 1:
-    fh, fw = max(16, round(height * params["flow_scale"])), max(16, round(width * params["flow_scale"]))
-  top, left, box_h, box_w = box
-  flow_box = jnp.asarray([top * fh / height, left * fw / width, box_h * fh / height,
-                          box_w * fw / width], jnp.float32)
+  fh, fw = frames_lib.flow_grid(height, width, params["flow_scale"])
+  flow_box = frames_lib.flow_window(box, height, width, (fh, fw))
   # The flow window is resampled like the shape image (shape.shape_images' method and antialias).
   resample = {"method": params["shape"].get("method", "linear"),
               "antialias": bool(params["shape"].get("antialias", True))}
   codes = [np.full((s, s, 2), flow_encoding.ZERO_CODE, np.uint8)]
-  prev = _flow_gray(frames[0], (fh, fw))
+  prev = frames_lib.flow_gray(frames[0], (fh, fw))
   for t in range(1, num_t):
-    cur = _flow_gray(frames[t], (fh, fw))
+    cur = frames_lib.flow_gray(frames[t], (fh, fw))
     flow = tvl1.tvl1_flow(prev, cur, **params["tvl1"])
-    codes.append(_crop_encode(flow, flow_box, s, params["flow_bound"], resample["method"],
+    codes.append(frames_lib.crop_encode(flow, flow_box, s, params["flow_bound"], resample["method"],
                               resample["antialias"]))
     prev = cur
     if progress is not None:

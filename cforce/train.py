@@ -5,6 +5,7 @@ only parses flags.
 The run directory DIR holds everything the run writes:
 
   DIR/config.json          the resolved config (evaluate and resume read it back)
+  DIR/preprocess.json      the training dataset's preprocessing parameters (cforce.stream reads them)
   DIR/checkpoints/latest/  the last `train.keep_checkpoints` epochs (cforce.checkpoint)
   DIR/checkpoints/best/    the epoch with the lowest validation MAE
   DIR/metrics.jsonl        one JSON object per epoch: epoch, step, train_loss, val_mae, val_rmse, ...

@@ -182,6 +182,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   workdir.mkdir(parents=True, exist_ok=True)
   ckpt_lib.save_config(workdir, config)
   data = data or experiment.load_data(config)
+  if data.info.get('params') and not (workdir / 'preprocess.json').exists():
+    # What cforce.stream must do to a live frame to feed this run exactly what training saw.
+    atomic_write_text(workdir / 'preprocess.json', json.dumps(data.info['params'], indent=2) + '\n')
   if not data.split.train:
     raise ConfigError(f'{config.data.dir}: the {config.data.split} split leaves no training sequence')
   epochs, steps_per_epoch = duration(config, len(data.split.train))

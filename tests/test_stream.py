@@ -1,5 +1,6 @@
 """cforce.stream: a network fed one step at a time (its recurrent state, MFN memory, geometry history
-and transformer cache carried between calls) computes what the offline network computes."""
+and transformer cache carried between calls) computes what the offline network computes, and a
+recording streamed frame by frame through the command gives the forces cforce.evaluate gives."""
 
 import jax
 import numpy as np
@@ -9,6 +10,7 @@ from cforce.models import estimator
 from cforce.models import resnet
 
 T_STREAM = 9
+FAST = {'xla_backend_optimization_level': 0}  # tiny networks run a few times: compiling dominates
 
 
 def _config(name):
@@ -39,8 +41,8 @@ def _inputs(cfg, t, seed=0):
 def _stream(net, variables, inputs, t):
   mask = np.ones((2, 1), bool)
   first = {k: v[:, :1] for k, v in inputs.items()}
-  carry = net.init(jax.random.key(0), first, mask)['carry']
-  step = jax.jit(lambda v, c, x: net.apply({**v, 'carry': c}, x, mask, mutable=['carry']))
+  carry = jax.jit(lambda x: net.init(jax.random.key(0), x, mask)['carry'], compiler_options=FAST)(first)
+  step = jax.jit(lambda v, c, x: net.apply({**v, 'carry': c}, x, mask, mutable=['carry']), compiler_options=FAST)
   out = []
   for k in range(t):
     y, c = step(variables, carry, {n: v[:, k:k + 1] for n, v in inputs.items()})
@@ -55,11 +57,11 @@ def test_streamed_network_equals_the_offline_network(name):
   offline, streamed = estimator.build(cfg), estimator.build(cfg, streaming=True)
   inputs = _inputs(cfg, T_STREAM)
   mask = np.ones((2, T_STREAM), bool)
-  variables = offline.init(jax.random.key(1), inputs, mask)
+  variables = jax.jit(lambda x: offline.init(jax.random.key(1), x, mask), compiler_options=FAST)(inputs)
   rng = np.random.default_rng(2)  # non-trivial statistics, so standardisation is exercised too
   variables['stats'] = jax.tree_util.tree_map(
       lambda x: np.asarray(rng.uniform(0.5, 1.5, x.shape), np.float32), variables['stats'])
-  want = np.asarray(jax.jit(lambda v, x: offline.apply(v, x, mask))(variables, inputs))
+  want = np.asarray(jax.jit(lambda v, x: offline.apply(v, x, mask), compiler_options=FAST)(variables, inputs))
   got = _stream(streamed, variables, inputs, T_STREAM)
   np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
   assert np.abs(want).max() > 1e-2
@@ -71,11 +73,101 @@ def test_streamed_transformer_sees_a_bounded_window():
   offline, streamed = estimator.build(cfg), estimator.build(cfg, streaming=True)
   inputs = _inputs(cfg, T_STREAM)
   mask = np.ones((2, T_STREAM), bool)
-  variables = offline.init(jax.random.key(1), inputs, mask)
-  want = np.asarray(offline.apply(variables, inputs, mask))
+  variables = jax.jit(lambda x: offline.init(jax.random.key(1), x, mask), compiler_options=FAST)(inputs)
+  want = np.asarray(jax.jit(lambda v, x: offline.apply(v, x, mask), compiler_options=FAST)(variables, inputs))
   got = _stream(streamed, variables, inputs, T_STREAM)
   np.testing.assert_allclose(got[:, :4], want[:, :4], atol=1e-5)  # ≤ window + 1 steps: exact
   assert np.abs(got[:, 4:] - want[:, 4:]).max() > 1e-4                # later: the window only
   cfg.transformer.causal = False
   with pytest.raises(Exception, match='model.transformer.causal'):
     estimator.build(cfg, streaming=True)
+
+
+# --------------------------------------------------------------------------------------------------
+# End to end: recordings through the command equal cforce.evaluate's predictions.
+
+import csv  # noqa: E402
+import pathlib  # noqa: E402
+import sys  # noqa: E402
+
+import tinydata  # noqa: E402
+from cforce import evaluation  # noqa: E402
+from cforce import prepare  # noqa: E402
+from cforce import stream  # noqa: E402
+from cforce import training  # noqa: E402
+from cforce.data import sim  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'experiments'))
+import tiny  # noqa: E402  pylint: disable=g-import-not-at-top,wrong-import-position
+
+
+@pytest.fixture(scope='module')
+def recordings(tmp_path_factory):
+  tinydata.use_compilation_cache()
+  root = tmp_path_factory.mktemp('stream')
+  sim.simulate_dataset(root / 'raw', 4, seed=5, preset='small', progress=False)
+  prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,
+                  progress=False)
+  return root
+
+
+def _train(root, network, frozen=True, **model):
+  c = tiny.get_config(network)
+  c.data.raw_dir, c.data.dir = str(root / 'raw'), str(root / 'prepared')
+  c.data.pad_multiple, c.data.val_fraction = 48, 0.0
+  c.train.epochs, c.train.batch_size = 1, 4
+  c.model.backbone.frozen = frozen
+  for k, v in model.items():
+    c.model[k] = v
+  run = root / 'runs' / network
+  training.train(c, run)
+  return run, evaluation.evaluate(run, checkpoint='latest', split='test')
+
+
+@pytest.fixture(scope='module')
+def runs(recordings):
+  """A frozen-feature MFN with the geometry's history, and an end-to-end GRU concat network."""
+  return {'lstm_mfn': _train(recordings, 'lstm_mfn', use_geometry=True, geometry_history=True,
+                             geometry_skip=True),
+          'gru_concat': _train(recordings, 'gru_concat', frozen=False)}
+
+
+def _streamed(run, rec, out):
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--checkpoint', 'latest',
+                      '--recording', str(rec), '--out', str(out)]) == 0
+  return np.array([[float(r['fx']), float(r['fz'])] for r in csv.DictReader(open(out))])
+
+
+def _offline(run, name):
+  rows = [r for r in csv.DictReader(open(run / 'eval' / 'predictions.csv')) if r['sequence'] == name]
+  return np.array([[float(r['fx_pred']), float(r['fz_pred'])] for r in rows])
+
+
+@pytest.mark.parametrize('network', ['lstm_mfn', 'gru_concat'])
+def test_streaming_a_recording_equals_evaluate(recordings, runs, tmp_path, network):
+  run, metrics = runs[network]
+  assert (run / stream.PREPROCESS_FILE).is_file()
+  for name in metrics['sequences']:
+    got = _streamed(run, recordings / 'raw' / name, tmp_path / f'{name}.csv')
+    want = _offline(run, name)
+    assert got.shape == want.shape and len(got) > 10
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
+  rec = recordings / 'raw' / 'seq_0000'
+  (tmp_path / 'empty').mkdir()
+  assert stream.main(['cforce.stream', '--workdir', str(tmp_path / 'empty'), '--recording', str(rec)]) == 2
+  assert 'no saved config' in capsys.readouterr().err
+  run, _ = runs['lstm_mfn']
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9', '--tissue-angle', '-20',
+                      '--mm-per-px', '0.1']) == 2
+  assert 'camera 9: cannot be opened' in capsys.readouterr().err
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9']) == 2
+  assert 'rig geometry' in capsys.readouterr().err
+  loaded = stream.load_run(run, 'latest')
+  frame = np.zeros((48, 64, 3), np.uint8)
+  state = stream.init(loaded, frame, {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1})
+  with pytest.raises(stream.RecordingError, match='the stream started with'):
+    stream.step(loaded, state, np.zeros((40, 64, 3), np.uint8))

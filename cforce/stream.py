@@ -1,0 +1,411 @@
+"""Live force estimation, one frame at a time: `python -m cforce.stream --workdir RUN (--recording DIR |
+--video FILE | --camera INDEX) [--out forces.csv] [--video-out annotated.mp4] [--plot]`.
+
+The offline pipeline (`cforce.prepare` then the network over the whole sequence) is causal frame by
+frame, so it can run live. As library functions:
+
+  run = load_run(workdir)                 the trained network in streaming form, its checkpoint's
+                                          variables (standardisation statistics included) and the
+                                          preprocessing parameters of the dataset it was trained on
+  state = init(run, first_frame, meta)    ViBe model (from the background plate when given, else the
+                                          first frame), per-frame PRNG keys, previous gray frame, a
+                                          ring buffer of the last L flow codes, the last detected tip
+                                          angle, and the network's carried state (LSTM/GRU carries,
+                                          MFN memory, geometry history, transformer cache)
+  state, force = step(run, state, frame)  one frame in, (Fx, Fz) in N out
+
+Each stage is the same jit-compiled per-frame function `cforce.prepare` runs
+(`cforce.preprocess.frames`), with the parameters recorded in the run (RUN/preprocess.json, written by
+the trainer, else the training dataset's metadata), so a stream cannot preprocess differently from
+training. Streamed forces equal `cforce.evaluate`'s per-frame predictions, with one exception:
+offline, frames before the first detected tip electrode take the first detected angle (a look
+ahead); live, they take 0° until one is detected. Transformer networks attend to the last
+`model.transformer.stream_window` steps (exact for sequences up to that length + 1).
+
+The command writes a CSV `frame,t,fx,fz,latency_s` (t: the recording's frame time, or seconds since
+the first frame for a video or camera) and prints a summary of the per-frame latency. A camera that
+does not open, a frame of another size than the first, a run without a checkpoint: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import tempfile
+import time
+import zlib
+from typing import Any, Iterator, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cforce import checkpoint as ckpt_lib
+from cforce import experiment
+from cforce.data import dataset
+from cforce.data import recording as recording_lib
+from cforce.errors import CheckpointError, ConfigError, RecordingError, cli_main
+from cforce.models import estimator
+from cforce.models import features as features_lib
+from cforce.models import resnet
+from cforce.preprocess import flow_encoding, moments, shape, tip_angle, tvl1
+from cforce.preprocess import frames as frames_lib
+
+PREPROCESS_FILE = 'preprocess.json'
+STAGES = ('vibe', 'shape', 'tip_angle', 'flow', 'backbone', 'network')
+_KEY_CHUNK = 4096
+
+
+@dataclasses.dataclass
+class Run:
+  """A trained run, ready to stream (`load_run`)."""
+  workdir: pathlib.Path
+  config: Any
+  params: dict[str, Any]        # the preprocessing parameters of cforce.prepare.make_params
+  model: estimator.Estimator    # built with streaming=True
+  variables: dict[str, Any]     # params and stats (and batch_stats), without the carry
+  carry0: Any                   # the network's carried state before the first frame
+  checkpoint_step: int
+  backbones: dict[str, Any]     # frozen backbones: modality -> (jitted apply, variables)
+  network_step: Any             # jitted (variables, carry, batch) -> (force (1, 1, 2), carry)
+
+
+def preprocess_params(workdir: pathlib.Path, config) -> dict[str, Any]:
+  """The run's preprocessing parameters: RUN/preprocess.json, else the training dataset's metadata."""
+  path = workdir / PREPROCESS_FILE
+  if path.is_file():
+    try:
+      return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+      raise ConfigError(f'{path}: not valid JSON ({e.msg})') from None
+  data_dir = pathlib.Path(config.data.dir)
+  if dataset.is_complete(data_dir):
+    params = dataset.dataset_info(data_dir).get('params')
+    if params:
+      return params
+  raise ConfigError(f'{workdir}: no {PREPROCESS_FILE} and no prepared dataset at {data_dir} to read the '
+                    'preprocessing parameters from')
+
+
+def _one_step_batch(config, params: Mapping[str, Any], in_dims: Mapping[str, int]) -> dict[str, np.ndarray]:
+  """A (1, 1) batch of zeros with the shapes the network reads."""
+  s = int(params['image_size'])
+  batch = {'angle': np.zeros((1, 1), np.float32), 'geometry': np.zeros((1, 1, 6), np.float32),
+           'mask': np.ones((1, 1), bool)}
+  for m in config.model.modalities:
+    if config.model.backbone.frozen:
+      batch[m] = np.zeros((1, 1, in_dims[m]), np.float32)
+    else:
+      channels = 3 if m == 'shape' else 2 * int(config.model.flow_stack)
+      batch[m] = np.zeros((1, 1, s, s, channels), np.uint8)
+  return batch
+
+
+def load_run(workdir: str | os.PathLike, checkpoint: str | int = 'best') -> Run:
+  """The run at `workdir` (a `cforce.train` directory) in streaming form (see module doc)."""
+  workdir = pathlib.Path(workdir)
+  config = ckpt_lib.load_config(workdir)
+  params = preprocess_params(workdir, config)
+  if int(params['flow_stack']) != int(config.model.flow_stack):
+    raise ConfigError(f'{workdir}: model.flow_stack {config.model.flow_stack} differs from the '
+                      f"preprocessing's flow_stack {params['flow_stack']}")
+  model = estimator.build(config.model, streaming=True)
+  image_size = int(params['image_size'])
+  backbones, in_dims = {}, {}
+  if config.model.backbone.frozen:
+    for m in config.model.modalities:
+      module = estimator.backbone(config.model, m)
+      variables, _ = features_lib.backbone_variables(config.model, m, module, module.in_channels, image_size,
+                                                     config.seed)
+      norm = config.model.backbone.normalization_shape if m == 'shape' else config.model.backbone.normalization_flow
+      apply = jax.jit(lambda v, x, mod=module, k=norm: mod.apply(v, resnet.normalize(x, k), train=False))
+      backbones[m] = (apply, variables)
+      in_dims[m] = resnet.feature_dim(module.depth, module.width)
+  batch = _one_step_batch(config, params, in_dims)
+  ckpts = ckpt_lib.Checkpoints(workdir, keep=max(1, int(config.train.keep_checkpoints)))
+  try:
+    has_any = ckpts.latest_step() is not None
+  finally:
+    ckpts.close()
+  if not has_any:
+    raise CheckpointError(f'{workdir}: no checkpoint to stream (train the run first)')
+  variables, step = experiment.restore_variables(workdir, config, model, batch, checkpoint)
+  inputs = experiment.model_inputs(batch, config.model)
+  carry0 = jax.jit(lambda b: model.init({'params': jax.random.PRNGKey(0)}, experiment.model_inputs(b, config.model),
+                                        b['mask'], train=False)['carry'])(batch)
+  model_cfg = config.model
+
+  def network(variables, carry, b):
+    force, new = model.apply({**variables, 'carry': carry}, experiment.model_inputs(b, model_cfg), b['mask'],
+                             train=False, mutable=['carry'])
+    return force, new['carry']
+
+  del inputs
+  return Run(workdir=workdir, config=config, params=params, model=model, variables=variables, carry0=carry0,
+             checkpoint_step=int(step), backbones=backbones, network_step=jax.jit(network))
+
+
+def _frame_keys(name: str, seed: int) -> tuple[jax.Array, jax.Array]:
+  """(ViBe init key, per-frame step key root) of a sequence, as `cforce.prepare` derives them."""
+  key = jax.random.fold_in(jax.random.key(seed), zlib.crc32(name.encode()))
+  return tuple(jax.random.split(key))
+
+
+def init(run: Run, first_frame: np.ndarray, meta: Mapping[str, Any], *, background: np.ndarray | None = None,
+         name: str = '') -> dict[str, Any]:
+  """The stream's state before `first_frame` (H, W, 3) uint8 is stepped (see module doc).
+
+  meta: the recording's metadata (tissue_angle_deg, mm_per_px). name: the sequence name that seeds
+  ViBe's randomness as `cforce.prepare` does (any string for a live camera).
+  """
+  frame = np.asarray(first_frame)
+  if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
+    raise RecordingError('frame 0', f'must be (H, W, 3) uint8 RGB, got {frame.shape} {frame.dtype}')
+  for k in ('tissue_angle_deg', 'mm_per_px'):
+    if k not in meta:
+      raise ConfigError(f'stream metadata: {k} is required')
+  p = run.params
+  h, w = frame.shape[:2]
+  init_key, step_key = _frame_keys(name, int(p['seed']))
+  base = frame if background is None else np.asarray(background)
+  if base.shape != frame.shape:
+    raise RecordingError('background', f'{base.shape} differs in size from the frames {frame.shape}')
+  grid = frames_lib.flow_grid(h, w, float(p['flow_scale']))
+  box = shape.crop_box((h, w), p['shape'].get('crop', 'full'), p['shape'].get('roi'))
+  s, flow_stack = int(p['image_size']), int(p['flow_stack'])
+  return {
+      'frame_hw': (h, w), 't': 0, 'meta': dict(meta),
+      'vibe': frames_lib.vibe_init(init_key, base, **p['vibe']),
+      'step_key': step_key, 'keys': jax.random.split(step_key, _KEY_CHUNK),
+      'box': box, 'box_arr': jnp.asarray(box, jnp.float32),
+      'grid': grid, 'flow_box': frames_lib.flow_window(box, h, w, grid),
+      'prev_gray': None,
+      'flow_ring': np.full((flow_stack, s, s, 2), flow_encoding.ZERO_CODE, np.uint8),
+      'angle': None,
+      'carry': run.carry0,
+  }
+
+
+def _timed(timings: dict | None, name: str, fn):
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn())
+  if timings is not None:
+    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+  return out
+
+
+def step(run: Run, state: dict[str, Any], frame: np.ndarray,
+         timings: dict[str, float] | None = None) -> tuple[dict[str, Any], np.ndarray]:
+  """One frame (H, W, 3) uint8 -> (new state, (2,) float32 force Fx, Fz in N).
+
+  With `timings`, the seconds of each stage (`STAGES`) are added to it.
+  """
+  frame = np.asarray(frame)
+  if frame.shape[:2] != state['frame_hw'] or frame.ndim != 3 or frame.shape[-1] != 3:
+    raise RecordingError(f"frame {state['t']}", f"is {frame.shape}, the stream started with "
+                         f"{state['frame_hw'] + (3,)}")
+  p, cfg = run.params, run.config
+  s = int(p['image_size'])
+  state = dict(state)
+  t = state['t']
+  if t >= len(state['keys']):
+    state['keys'] = jax.random.split(state['step_key'], (t // _KEY_CHUNK + 1) * _KEY_CHUNK)
+  vibe_state, mask = _timed(timings, 'vibe', lambda: frames_lib.vibe_step(state['vibe'], frame, state['keys'][t]))
+  state['vibe'] = vibe_state
+  opts = {k: p['shape'][k] for k in ('method', 'antialias') if k in p['shape']}
+  image = np.asarray(_timed(timings, 'shape', lambda: shape.masked_frame(frame, mask, state['box_arr'], s, **opts)))
+  res = _timed(timings, 'tip_angle', lambda: tip_angle.tip_angle(
+      frame, state['meta']['tissue_angle_deg'], state['meta']['mm_per_px'], **p['tip_angle']))
+  if bool(res.valid):
+    state['angle'] = float(res.angle_deg)
+  angle = 0.0 if state['angle'] is None else state['angle']
+
+  def flow():
+    gray = frames_lib.flow_gray(frame, state['grid'])
+    if state['prev_gray'] is None:
+      code = jnp.full((s, s, 2), flow_encoding.ZERO_CODE, jnp.uint8)
+    else:
+      field = tvl1.tvl1_flow(state['prev_gray'], gray, **p['tvl1'])
+      code = frames_lib.crop_encode(field, state['flow_box'], s, float(p['flow_bound']),
+                                    p['shape'].get('method', 'linear'), bool(p['shape'].get('antialias', True)))
+    return gray, code
+
+  gray, code = _timed(timings, 'flow', flow) if 'flow' in cfg.model.modalities else (None, None)
+  state['prev_gray'] = gray
+  if code is not None:
+    state['flow_ring'] = np.concatenate([state['flow_ring'][1:], np.asarray(code)[None]])
+  flow_input = np.concatenate(list(state['flow_ring']), axis=-1)  # (S, S, 2L), oldest first
+
+  batch = {'angle': np.full((1, 1), angle, np.float32), 'mask': np.ones((1, 1), bool),
+           'geometry': moments.shape_moments(image[None])[None]}
+  raw = {'shape': image, 'flow': flow_input}
+  for m in cfg.model.modalities:
+    if m in run.backbones:
+      apply, variables = run.backbones[m]
+      batch[m] = np.asarray(_timed(timings, 'backbone', lambda: apply(variables, raw[m][None])))[None]
+    else:
+      batch[m] = raw[m][None, None]
+  force, carry = _timed(timings, 'network', lambda: run.network_step(run.variables, state['carry'], batch))
+  state['carry'] = carry
+  state['t'] = t + 1
+  return state, np.asarray(force, np.float32)[0, 0]
+
+
+# --------------------------------------------------------------------------------------------------
+# Frame sources and the command.
+
+
+def _recording_frames(path: pathlib.Path):
+  rec = recording_lib.load_recording(path)
+  return rec.name, rec.meta, rec.background, ((t, f) for t, f in zip(rec.frame_times, rec.frames))
+
+
+def _capture_frames(source, what: str) -> Iterator[tuple[float, np.ndarray]]:
+  import cv2  # pylint: disable=g-import-not-at-top
+  cap = cv2.VideoCapture(source)
+  if not cap.isOpened():
+    raise RecordingError(what, 'cannot be opened')
+  t0 = None
+  try:
+    while True:
+      ok, bgr = cap.read()
+      if not ok:
+        return
+      now = time.monotonic()
+      t0 = now if t0 is None else t0
+      yield now - t0, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+  finally:
+    cap.release()
+
+
+def _meta_from_args(args) -> dict[str, Any]:
+  if args.meta:
+    try:
+      meta = json.loads(pathlib.Path(args.meta).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+      raise ConfigError(f'{args.meta}: cannot read metadata ({e})') from None
+  else:
+    meta = {}
+  if args.tissue_angle is not None:
+    meta['tissue_angle_deg'] = args.tissue_angle
+  if args.mm_per_px is not None:
+    meta['mm_per_px'] = args.mm_per_px
+  missing = [k for k in ('tissue_angle_deg', 'mm_per_px') if k not in meta]
+  if missing:
+    raise ConfigError(f'--video/--camera need the rig geometry: give --meta meta.json or '
+                      f'--{missing[0].replace("_deg", "").replace("_", "-")}')
+  return meta
+
+
+def stream_frames(run: Run, frames, meta, *, background=None, name: str = '', writer=None,
+                  video_out=None) -> dict[str, Any]:
+  """Streams `frames` ((t, frame) pairs) through `run`; each row goes to the csv `writer`. Returns
+  a latency summary."""
+  state, latencies, timings, n = None, [], {}, 0
+  for t, frame in frames:
+    start = time.perf_counter()
+    if state is None:
+      state = init(run, frame, meta, background=background, name=name)
+    state, force = step(run, state, frame, timings)
+    latency = time.perf_counter() - start
+    latencies.append(latency)
+    if writer is not None:
+      writer.writerow([n, f'{float(t):.6f}', f'{force[0]:.7f}', f'{force[1]:.7f}', f'{latency:.6f}'])
+    if video_out is not None:
+      video_out(frame, force)
+    n += 1
+  if n == 0:
+    raise RecordingError(name or 'the source', 'no frames to stream')
+  lat = np.asarray(latencies[1:] or latencies)  # the first frame pays for compilation
+  return {'frames': n, 'latency_median_s': float(np.median(lat)), 'latency_p95_s': float(np.percentile(lat, 95)),
+          'first_frame_s': float(latencies[0]), 'stage_s': {k: v / n for k, v in timings.items()}}
+
+
+def _annotator(path: str, fps: float):
+  import cv2  # pylint: disable=g-import-not-at-top
+  holder = {}
+
+  def write(frame, force):
+    if 'w' not in holder:
+      h, w = frame.shape[:2]
+      holder['w'] = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*'mp4v'), fps, (w, h))
+      if not holder['w'].isOpened():
+        raise ConfigError(f'{path}: cannot write a video there')
+    bgr = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
+    cv2.putText(bgr, f'Fx {force[0]:+.3f} N  Fz {force[1]:+.3f} N', (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
+                (0, 255, 255), 2)
+    holder['w'].write(bgr)
+
+  write.close = lambda: holder['w'].release() if 'w' in holder else None
+  return write
+
+
+@cli_main
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m cforce.stream', description=__doc__.split('\n\n')[0])
+  parser.add_argument('--workdir', required=True, help='run directory of cforce.train')
+  parser.add_argument('--checkpoint', default='best', help="'best', 'latest' or a step number")
+  src = parser.add_mutually_exclusive_group(required=True)
+  src.add_argument('--recording', help='a recording folder (cforce.data.recording format)')
+  src.add_argument('--video', help='a video file OpenCV reads')
+  src.add_argument('--camera', type=int, help='a camera index OpenCV opens')
+  parser.add_argument('--meta', help='meta.json with tissue_angle_deg and mm_per_px (video/camera)')
+  parser.add_argument('--tissue-angle', type=float, help='tissue_angle_deg (video/camera)')
+  parser.add_argument('--mm-per-px', type=float, help='mm_per_px (video/camera)')
+  parser.add_argument('--out', help='CSV of frame,t,fx,fz,latency_s (default: stdout)')
+  parser.add_argument('--video-out', help='annotated output video (.mp4)')
+  args = parser.parse_args(sys.argv[1:] if argv is None else argv[1:])
+  try:
+    checkpoint: str | int = int(args.checkpoint)
+  except ValueError:
+    checkpoint = args.checkpoint
+  experiment.enable_compilation_cache()
+  run = load_run(args.workdir, checkpoint)
+  if args.recording:
+    name, meta, background, frames = _recording_frames(pathlib.Path(args.recording))
+  else:
+    name, meta, background = 'live', _meta_from_args(args), None
+    frames = _capture_frames(args.video if args.video else args.camera,
+                             args.video if args.video else f'camera {args.camera}')
+  annotate = _annotator(args.video_out, 10.0) if args.video_out else None
+  out_path = pathlib.Path(args.out) if args.out else None
+  tmp = None
+  try:
+    if out_path is None:
+      f = sys.stdout
+    else:
+      out_path.parent.mkdir(parents=True, exist_ok=True)
+      fd, tmp = tempfile.mkstemp(prefix=f'.{out_path.name}.', dir=out_path.parent)
+      f = os.fdopen(fd, 'w', newline='')
+    try:
+      writer = csv.writer(f)
+      writer.writerow(['frame', 't', 'fx', 'fz', 'latency_s'])
+      summary = stream_frames(run, frames, meta, background=background, name=name, writer=writer,
+                              video_out=annotate)
+    finally:
+      if f is not sys.stdout:
+        f.close()
+    if tmp is not None:
+      os.replace(tmp, out_path)
+      tmp = None
+  except OSError as e:
+    raise ConfigError(f'{e.filename or args.out}: {e.strerror}') from None
+  finally:
+    if tmp is not None and os.path.exists(tmp):
+      os.unlink(tmp)
+    if annotate is not None:
+      annotate.close()
+  print(f"cforce: streamed {summary['frames']} frames with {run.config.model.name} (step "
+        f"{run.checkpoint_step}): latency median {summary['latency_median_s'] * 1e3:.1f} ms, p95 "
+        f"{summary['latency_p95_s'] * 1e3:.1f} ms ({1 / summary['latency_median_s']:.1f} frames/s); first "
+        f"frame {summary['first_frame_s']:.1f} s with compilation", file=sys.stderr)
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
