@@ -1,24 +1,9 @@
 """Evaluation of a trained run: `python -m cforce.evaluate --workdir DIR [--checkpoint best|latest|STEP]
 [--split test|val|train]`, and comparison of runs: `python -m cforce.evaluate --compare DIR1 DIR2 ...`.
 
-Evaluating restores the checkpoint and the run's saved config (DIR/config.json), predicts every sequence
-of the split and replaces DIR/eval/ (written in a temp folder, then renamed) with:
-
-  metrics.json           MAE (N), MSE (N²), RMSE (N) overall and per axis (x, z); MAE as % of the
-                         measured force range; box statistics of |error| (mean, q1, median, q3, min, max,
-                         iqr — Table V); split, checkpoint step, network, sequence names; and
-                         `baselines`: the same metrics of the median and ridge predictors fitted on the
-                         run's training split (cforce.baselines), with `ratio` = network MAE / baseline
-                         MAE — a network that has learned is well under 1 against both
-  predictions.csv        sequence,frame,t,fx,fz,fx_pred,fz_pred,fx_median,fz_median,fx_ridge,fz_ridge
-                         (s, N) — one row per frame
-  force_longest.png      predicted vs measured force over time, longest sequence of the split (Fig 6)
-  force_shortest.png     the same for the shortest sequence (Fig 7)
-  error_histogram.png    histogram and density of the signed error per axis (Fig 9)
-
-Comparing reads each DIR/eval/, draws the |error| box plots side by side (Fig 8) into
-<out>/boxplot.png, and prints (and writes to <out>/table.md) a Table-IV-style markdown table with the
-Table-V box statistics.
+Evaluating restores the checkpoint and the run's saved config and replaces DIR/eval/ with metrics.json
+(network and baselines), predictions.csv and the figures of Figs 6, 7 and 9; comparing draws the Fig 8
+box plot and prints a Table-IV-style table. What each file holds: `cforce.evaluation`.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-ENTRY_POINTS = ('cforce.train', 'cforce.evaluate', 'cforce.sweep')
+ENTRY_POINTS = ('cforce.train', 'cforce.evaluate', 'cforce.sweep', 'cforce.stream')
 
 
 @pytest.mark.parametrize('module', ENTRY_POINTS)
