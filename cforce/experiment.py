@@ -70,6 +70,9 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('train.epochs', c.train.epochs >= 1, '≥ 1'),
       ('optim.learning_rate', c.optim.learning_rate > 0, '> 0'),
       ('data.flow_stack', d.flow_stack >= 1, '≥ 1'),
+      ('train.window', not (c.model.get('geometry_history', False) and c.train.get('window', 0) > 0),
+       '0 with model.geometry_history (the history is relative to a sequence\'s first frame, which a '
+       'random window cuts off)'),
   ]
   for field, ok, want in checks:
     if not ok:

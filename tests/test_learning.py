@@ -16,9 +16,7 @@ import pytest
 import tinydata
 from cforce import evaluation
 from cforce import experiment
-from cforce import prepare
 from cforce import training
-from cforce.data import sim
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'experiments'))
@@ -28,10 +26,7 @@ import tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
 @pytest.fixture(scope='module')
 def simulated(tmp_path_factory):
   tinydata.use_compilation_cache()
-  root = tmp_path_factory.mktemp('learn')
-  sim.simulate_dataset(root / 'raw', 12, seed=3, preset='small', progress=False)
-  return prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,
-                         progress=False)
+  return tinydata.simulate_and_prepare(tmp_path_factory.mktemp('learn'), 12, seed=3)
 
 
 def test_small_network_fits_simulated_sequences_far_below_the_median(simulated, tmp_path):

@@ -92,10 +92,8 @@ import sys  # noqa: E402
 
 import tinydata  # noqa: E402
 from cforce import evaluation  # noqa: E402
-from cforce import prepare  # noqa: E402
 from cforce import stream  # noqa: E402
 from cforce import training  # noqa: E402
-from cforce.data import sim  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'experiments'))
@@ -106,9 +104,7 @@ import tiny  # noqa: E402  pylint: disable=g-import-not-at-top,wrong-import-posi
 def recordings(tmp_path_factory):
   tinydata.use_compilation_cache()
   root = tmp_path_factory.mktemp('stream')
-  sim.simulate_dataset(root / 'raw', 4, seed=5, preset='small', progress=False)
-  prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,
-                  progress=False)
+  tinydata.simulate_and_prepare(root, 4, seed=5)
   return root
 
 

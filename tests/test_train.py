@@ -20,6 +20,7 @@ from cforce import checkpoint
 from cforce import experiment
 from cforce import train
 from cforce import training
+from cforce.errors import ConfigError
 from cforce.preprocess import history, moments
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -267,6 +268,13 @@ def test_warmup_cosine_schedule():
   assert abs(float(lr(60)) - 5e-3) < 1e-6 and float(lr(110)) < 1e-9
   c.optim.schedule = 'constant'
   assert float(training.schedule(c, 110)(77)) == 1e-2
+
+
+def test_random_windows_are_refused_with_geometry_history():
+  c = _config('unused')
+  c.model.geometry_history, c.train.window = True, 16
+  with pytest.raises(ConfigError, match='train.window'):
+    experiment.resolve_config(c)
 
 
 def test_steps_set_the_duration():

@@ -42,6 +42,16 @@ def write_tiny_dataset(data_dir: pathlib.Path, num: int = 12, size: int = 16, se
   return data_dir
 
 
+def simulate_and_prepare(root: pathlib.Path, num: int, seed: int) -> pathlib.Path:
+  """`num` simulated 'small' recordings in root/raw, prepared at 16 px (flow stack 2, TV-L1 at 1/8
+  resolution) into root/prepared; returns the prepared dataset's folder."""
+  from cforce import prepare  # pylint: disable=g-import-not-at-top
+  from cforce.data import sim  # pylint: disable=g-import-not-at-top
+  sim.simulate_dataset(root / 'raw', num, seed=seed, preset='small', progress=False)
+  return prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,
+                         progress=False)
+
+
 def use_compilation_cache() -> str:
   """Points JAX's persistent compilation cache at one folder shared by the training test files, so
   the tiny networks' steps are compiled once per machine rather than once per test file."""
