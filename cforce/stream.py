@@ -303,9 +303,10 @@ def _meta_from_args(args) -> dict[str, Any]:
 
 
 def stream_frames(run: Run, frames, meta, *, background=None, name: str = '', writer=None,
-                  video_out=None) -> dict[str, Any]:
-  """Streams `frames` ((t, frame) pairs) through `run`; each row goes to the csv `writer`. Returns
-  a latency summary."""
+                  video_out=None, plot=None) -> dict[str, Any]:
+  """Streams `frames` ((t, frame) pairs) through `run`; each row goes to the csv `writer`, each
+  annotated frame to `video_out(frame, force)` and each force to `plot(t, force)`. Returns a latency
+  summary."""
   state, latencies, timings, n = None, [], {}, 0
   for t, frame in frames:
     start = time.perf_counter()
@@ -318,6 +319,8 @@ def stream_frames(run: Run, frames, meta, *, background=None, name: str = '', wr
       writer.writerow([n, f'{float(t):.6f}', f'{force[0]:.7f}', f'{force[1]:.7f}', f'{latency:.6f}'])
     if video_out is not None:
       video_out(frame, force)
+    if plot is not None:
+      plot(float(t), force)
     n += 1
   if n == 0:
     raise RecordingError(name or 'the source', 'no frames to stream')
@@ -345,6 +348,39 @@ def _annotator(path: str, fps: float):
   return write
 
 
+def has_display() -> bool:
+  """Whether a plot window can open here (an X/Wayland display, or macOS / Windows)."""
+  return sys.platform in ('darwin', 'win32') or bool(os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY'))
+
+
+def _live_plot(every: int = 5, history_s: float = 20.0):
+  """plot(t, force): a window with Fx and Fz over the last `history_s` seconds, redrawn every
+  `every` frames so drawing never holds up the estimate."""
+  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  plt.ion()
+  fig, ax = plt.subplots(figsize=(7, 3))
+  lines = [ax.plot([], [], label=k)[0] for k in ('Fx', 'Fz')]
+  ax.set_xlabel('time (s)')
+  ax.set_ylabel('force (N)')
+  ax.legend(loc='upper left')
+  ts, fs = [], []
+
+  def plot(t, force):
+    ts.append(t)
+    fs.append(np.asarray(force, np.float64))
+    if len(ts) % every:
+      return
+    keep = [i for i, x in enumerate(ts) if x >= ts[-1] - history_s]
+    for k, line in enumerate(lines):
+      line.set_data([ts[i] for i in keep], [fs[i][k] for i in keep])
+    ax.relim()
+    ax.autoscale_view()
+    fig.canvas.draw_idle()
+    plt.pause(0.001)
+
+  return plot
+
+
 @cli_main
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog='python -m cforce.stream', description=__doc__.split('\n\n')[0])
@@ -359,6 +395,7 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--mm-per-px', type=float, help='mm_per_px (video/camera)')
   parser.add_argument('--out', help='CSV of frame,t,fx,fz,latency_s (default: stdout)')
   parser.add_argument('--video-out', help='annotated output video (.mp4)')
+  parser.add_argument('--plot', action='store_true', help='a live plot window of Fx, Fz (needs a display)')
   args = parser.parse_args(sys.argv[1:] if argv is None else argv[1:])
   try:
     checkpoint: str | int = int(args.checkpoint)
@@ -373,6 +410,12 @@ def main(argv: list[str] | None = None) -> int:
     frames = _capture_frames(args.video if args.video else args.camera,
                              args.video if args.video else f'camera {args.camera}')
   annotate = _annotator(args.video_out, 10.0) if args.video_out else None
+  plot = None
+  if args.plot:
+    if has_display():
+      plot = _live_plot()
+    else:
+      print('cforce: no display here: --plot ignored (the CSV and --video-out still work)', file=sys.stderr)
   out_path = pathlib.Path(args.out) if args.out else None
   tmp = None
   try:
@@ -386,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
       writer = csv.writer(f)
       writer.writerow(['frame', 't', 'fx', 'fz', 'latency_s'])
       summary = stream_frames(run, frames, meta, background=background, name=name, writer=writer,
-                              video_out=annotate)
+                              video_out=annotate, plot=plot)
     finally:
       if f is not sys.stdout:
         f.close()

@@ -167,3 +167,31 @@ def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
   state = stream.init(loaded, frame, {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1})
   with pytest.raises(stream.RecordingError, match='the stream started with'):
     stream.step(loaded, state, np.zeros((40, 64, 3), np.uint8))
+
+
+def test_annotated_video_and_plot(recordings, runs, tmp_path, monkeypatch, capsys):
+  import cv2  # pylint: disable=g-import-not-at-top
+  run, _ = runs['lstm_mfn']
+  monkeypatch.delenv('DISPLAY', raising=False)
+  monkeypatch.delenv('WAYLAND_DISPLAY', raising=False)
+  monkeypatch.setattr(sys, 'platform', 'linux')
+  rec = recordings / 'raw' / 'seq_0001'
+  video = tmp_path / 'annotated.mp4'
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--checkpoint', 'latest', '--recording',
+                      str(rec), '--out', str(tmp_path / 'f.csv'), '--video-out', str(video), '--plot']) == 0
+  assert 'no display here' in capsys.readouterr().err
+  cap = cv2.VideoCapture(str(video))
+  frames = 0
+  while cap.read()[0]:
+    frames += 1
+  assert frames == len(list(csv.DictReader(open(tmp_path / 'f.csv')))) > 10
+
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use('Agg')
+  plot = stream._live_plot(every=2)  # pylint: disable=protected-access
+  for t in range(6):
+    plot(0.1 * t, np.array([0.01 * t, -0.02 * t]))
+  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  line = plt.gcf().axes[0].lines[1]
+  np.testing.assert_allclose(line.get_ydata()[-1], -0.1)
+  plt.close('all')
