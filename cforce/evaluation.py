@@ -24,7 +24,6 @@ Table-V box statistics.
 from __future__ import annotations
 
 import csv
-import json
 import os
 import pathlib
 import shutil
@@ -40,7 +39,7 @@ from cforce import experiment
 from cforce import metrics as metrics_lib
 from cforce import plots
 from cforce.errors import ConfigError
-from cforce.io import atomic_write_text
+from cforce.io import atomic_write_text, to_json
 
 BASELINES = ('median', 'ridge')
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred',
@@ -120,7 +119,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     result['files'] = {'metrics': str(final / 'metrics.json'),
                        'predictions': str(final / 'predictions.csv'),
                        'figures': [str(p) for p in figures]}
-    (tmp / 'metrics.json').write_text(json.dumps(result, indent=2) + '\n')
+    (tmp / 'metrics.json').write_text(to_json(result, indent=2) + '\n')
     if final.exists():
       shutil.rmtree(final)
     os.replace(tmp, final)

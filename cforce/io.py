@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import pathlib
 import tempfile
+from typing import Any
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
@@ -20,3 +23,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     pathlib.Path(tmp).unlink(missing_ok=True)
     raise
   return path
+
+
+def _finite_or_none(x: Any) -> Any:
+  if isinstance(x, float) and not math.isfinite(x):
+    return None
+  if isinstance(x, dict):
+    return {k: _finite_or_none(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_finite_or_none(v) for v in x]
+  return x
+
+
+def to_json(obj: Any, **kwargs) -> str:
+  """Strict JSON (RFC 8259): NaN and ±inf, which have no JSON spelling, become null."""
+  return json.dumps(_finite_or_none(obj), allow_nan=False, **kwargs)

@@ -23,7 +23,6 @@ Each point keeps the parameters of its best validation epoch (early stopping per
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import pathlib
@@ -40,7 +39,7 @@ from cforce import checkpoint as ckpt_lib
 from cforce import experiment
 from cforce import training
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
-from cforce.io import atomic_write_text
+from cforce.io import atomic_write_text, to_json
 
 
 def grid_points(alphas: Sequence[float], betas: Sequence[float]) -> list[tuple[float, float]]:
@@ -215,7 +214,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
     diffs = [abs(a['val_mae'] - b['val_mae']) for a, b in zip(rows['vmapped'], rows['sequential'])
              if math.isfinite(a['val_mae']) and math.isfinite(b['val_mae'])]
     out['max_abs_diff_val_mae'] = max(diffs) if diffs else float('nan')
-  atomic_write_text(workdir / 'results.json', json.dumps(out, indent=2) + '\n')
+  atomic_write_text(workdir / 'results.json', to_json(out, indent=2) + '\n')
   table = results_table(out['rows'])
   atomic_write_text(workdir / 'results.md', table)
   out['table'] = table

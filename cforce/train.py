@@ -17,6 +17,13 @@ same batches from there on (an epoch's batch order is a pure function of (seed, 
 infinite loss stops the run at once with one line naming the step (exit 2); the checkpoints of the
 epochs before it stay as they were.
 
+A run directory is one experiment: a rerun with another config is refused, before anything is written,
+with the differing fields listed. Only the run's length and logging (`cforce.training.RESUMABLE`: more
+epochs or steps under a constant schedule, evaluation, logging and checkpoint-keeping fields) may change
+on resume, and only with `--allow_changes`. An epoch's metrics line is written before its checkpoint, and
+a resumed run drops lines after the checkpoint it resumes from, so the log never loses or repeats an
+epoch.
+
 `--folds` trains every cross-validation fold (data.split='kfold') in DIR/fold<k> and reports the mean ±
 std of the test metrics in DIR/cv.json.
 """
@@ -43,6 +50,8 @@ def _define_flags(argv: Sequence[str]):
   holder = config_flags.DEFINE_config_file('config', None, 'experiment config file (experiments/*.py)',
                                            flag_values=fv, sys_argv=list(argv))
   flags.DEFINE_string('workdir', None, 'run directory (checkpoints, metrics, evaluation)', flag_values=fv)
+  flags.DEFINE_boolean('allow_changes', False, 'resume an existing run with changed train.epochs / steps / '
+                       'logging fields (any other change is refused)', flag_values=fv)
   flags.DEFINE_boolean('folds', False, 'train every cross-validation fold (data.split=kfold) and report '
                        'mean ± std', flag_values=fv)
   return fv, holder
@@ -63,22 +72,23 @@ def main(argv: Sequence[str] | None = None) -> int:
   argv = list(sys.argv if argv is None else argv)
   fv, holder = _define_flags(argv)
   print_help_if_asked(argv, fv, 'python -m cforce.train --config experiments/X.py --workdir DIR '
-                      '[--config.FIELD=VALUE ...] [--folds]')
+                      '[--config.FIELD=VALUE ...] [--folds] [--allow_changes]')
   config = experiment.parse_config_flags(argv, fv, holder)
   if not fv.workdir:
     raise ConfigError('--workdir: required (the run directory)')
   experiment.enable_compilation_cache()
   if fv.folds:
-    s = training.train_folds(config, fv.workdir)
+    s = training.train_folds(config, fv.workdir, allow_changes=fv.allow_changes)
     for m in [k for k in s if k != 'folds']:
       print(f'cv {m.upper().replace("_", " ")}: {s[m]["mean"]:.4f} ± {s[m]["std"]:.4f}')
     print(f'summary: {pathlib.Path(fv.workdir) / "cv.json"}')
     return 0
   t0 = time.time()
-  res = training.train_and_evaluate(config, fv.workdir)
-  print(f'{config.model.name}: {res["epochs"]} epochs ({res["step"]} steps), best val MAE '
-        f'{res["best_val_mae"]:.4f} N; {time.time() - t0:.0f} s in all (data, features, training, '
-        'evaluation)')
+  res = training.train_and_evaluate(config, fv.workdir, allow_changes=fv.allow_changes)
+  best = (f'best val MAE {res["best_val_mae"]:.4f} N' if res['best_val_mae'] == res['best_val_mae']
+          else 'no validation split (the last epoch is kept)')
+  print(f'{config.model.name}: {res["epochs"]} epochs ({res["step"]} steps), {best}; '
+        f'{time.time() - t0:.0f} s in all (data, features, training, evaluation)')
   _print_summary(res)
   return 0
 

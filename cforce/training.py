@@ -32,7 +32,7 @@ from cforce import evaluation
 from cforce import experiment
 from cforce import losses
 from cforce.errors import CforceError, ConfigError
-from cforce.io import atomic_write_text
+from cforce.io import atomic_write_text, to_json
 from cforce.models import estimator
 from cforce.models import features as features_lib
 
@@ -168,19 +168,92 @@ def make_train_step(model, tx: optax.GradientTransformation, config):
 
 def _log(workdir: pathlib.Path, writer, record: dict) -> None:
   with open(workdir / 'metrics.jsonl', 'a') as f:
-    f.write(json.dumps(record) + '\n')
+    f.write(to_json(record) + '\n')
   for k, v in record.items():
     if k not in ('epoch', 'step') and isinstance(v, (int, float)) and math.isfinite(v):
       writer.add_scalar(k, v, record['step'])
   writer.flush()
 
 
+# Fields a resumed run may change (with allow_changes): they decide how long training goes on and what
+# it logs, not what a step computes. With a warm-up + cosine schedule the length sets the schedule, so
+# there it may not change either.
+RESUMABLE = ('train.epochs', 'train.steps', 'train.evaluate', 'train.eval_every', 'train.log_train_mae',
+             'train.keep_checkpoints', 'train.early_stopping_patience')
+
+
+def _flat(d: Mapping, prefix: str = '') -> dict:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, Mapping):
+      out.update(_flat(v, f'{prefix}{k}.'))
+    else:
+      out[f'{prefix}{k}'] = v
+  return out
+
+
+def config_differences(saved: ml_collections.ConfigDict, config: ml_collections.ConfigDict) -> dict:
+  """{field: (saved value, new value)} of every field where two configs differ, compared as their JSON."""
+  a = _flat(json.loads(saved.to_json_best_effort()))
+  b = _flat(json.loads(config.to_json_best_effort()))
+  return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def check_rerun(workdir: pathlib.Path, config: ml_collections.ConfigDict, allow_changes: bool) -> bool:
+  """Compares `config` with the run's saved config.json, if any. Returns whether it must be rewritten.
+
+  Raises ConfigError listing the differing fields — before anything is written — when they differ,
+  unless every difference is in RESUMABLE and `allow_changes` is set.
+  """
+  if not (workdir / ckpt_lib.CONFIG_FILE).exists():
+    return True
+  diff = config_differences(ckpt_lib.load_config(workdir), config)
+  if not diff:
+    return False
+  fixed = [k for k in diff if k not in RESUMABLE]
+  if config.optim.get('schedule', 'constant') != 'constant':
+    fixed += [k for k in ('train.epochs', 'train.steps') if k in diff]
+  shown = '; '.join(f'{k}: {a!r} -> {b!r}' for k, (a, b) in list(diff.items())[:4])
+  more = f' and {len(diff) - 4} more' if len(diff) > 4 else ''
+  if fixed:
+    raise ConfigError(f'{workdir}: this run was trained with another config ({shown}{more}); '
+                      'a run directory is one experiment: use a new --workdir')
+  if not allow_changes:
+    raise ConfigError(f'{workdir}: the config differs from the run\'s ({shown}{more}); these fields may change '
+                      'on resume: pass --allow_changes to resume with them, or use a new --workdir')
+  print(f'cforce: resuming {workdir} with changed {", ".join(diff)}', file=sys.stderr)
+  return True
+
+
+def _truncate_log(workdir: pathlib.Path, epoch: int) -> None:
+  """Drops metrics.jsonl lines after `epoch` (the restored checkpoint's): an epoch whose line was
+  written but whose checkpoint was not is trained and logged again, once."""
+  path = workdir / 'metrics.jsonl'
+  if not path.exists():
+    return
+  lines = path.read_text().splitlines()
+  keep = []
+  for line in lines:
+    try:
+      if int(json.loads(line)['epoch']) <= epoch:
+        keep.append(line)
+    except (ValueError, KeyError, TypeError):
+      continue  # a line cut short by a kill
+  if len(keep) != len(lines):
+    atomic_write_text(path, ''.join(l + '\n' for l in keep))
+
+
 def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
-          data: experiment.Data | None = None) -> tuple[State, experiment.Data]:
-  """Trains (or resumes) one run; returns the final state and the data it used."""
+          data: experiment.Data | None = None, allow_changes: bool = False) -> tuple[State, experiment.Data]:
+  """Trains (or resumes) one run; returns the final state and the data it used.
+
+  A rerun on an existing run directory must bring the same config, or one that differs only in
+  RESUMABLE fields with `allow_changes` (see `check_rerun`).
+  """
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
-  ckpt_lib.save_config(workdir, config)
+  if check_rerun(workdir, config, allow_changes):
+    ckpt_lib.save_config(workdir, config)
   data = data or experiment.load_data(config)
   if data.info.get('params') and not (workdir / 'preprocess.json').exists():
     # What cforce.stream must do to a live frame to feed this run exactly what training saw.
@@ -195,6 +268,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   if ckpts.latest_step() is not None:
     state, step = ckpts.restore(state, 'latest')
     print(f'cforce: resuming {workdir} from step {step} (epoch {int(state["epoch"])})', file=sys.stderr)
+  _truncate_log(workdir, int(state['epoch_logged']))
 
   step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0)
   predict_fn = jax.jit(experiment.make_predict(model, config))
@@ -247,8 +321,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
       state['stopped'] = jnp.int32(bool(patience) and int(state['bad_epochs']) >= patience)
       state['epoch_logged'] = jnp.int32(epoch + 1)
       record['time_s'] = time.time() - t0
+      _log(workdir, writer, record)  # before the checkpoint: a kill between the two repeats this epoch
       ckpts.save(int(state['step']), state, metrics={'val_mae': float(val)}, is_best=improved)
-      _log(workdir, writer, record)
       bar.set_postfix(epoch=epoch + 1, loss=f'{record["train_loss"]:.4f}',
                       val_mae=f'{record.get("val_mae", float("nan")):.4f}')
       if int(state['stopped']):
@@ -261,26 +335,27 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   return state, data
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
+                       allow_changes: bool = False) -> dict:
   """Trains one run (resuming when DIR has checkpoints) and evaluates its best checkpoint on the test
   split (when train.evaluate). Returns {'workdir', 'step', 'epochs', 'best_val_mae', 'test': metrics}."""
   config = experiment.resolve_config(config)
-  state, data = train(config, workdir)
+  state, data = train(config, workdir, allow_changes=allow_changes)
   out = {'workdir': str(workdir), 'step': int(state['step']), 'epochs': int(state['epoch']),
-         'best_val_mae': float(state['best_val'])}
+         'best_val_mae': float(state['best_val']) if data.split.val else float('nan')}
   if config.train.evaluate:
     out['test'] = evaluation.evaluate(workdir, checkpoint='best', split='test', data=data)
   return out
 
 
-def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, allow_changes: bool = False) -> dict:
   """Cross-validation: every fold of data.num_folds trained in DIR/fold<k>; mean ± std in DIR/cv.json."""
   workdir = pathlib.Path(workdir)
   rows = []
   for k in range(config.data.num_folds):
     c = ml_collections.ConfigDict(config.to_dict())
     c.data.split, c.data.fold, c.train.evaluate = 'kfold', k, True
-    res = train_and_evaluate(c, workdir / f'fold{k}')
+    res = train_and_evaluate(c, workdir / f'fold{k}', allow_changes=allow_changes)
     t = res['test']
     rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
                  **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']}})
@@ -288,6 +363,6 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -
   for m in [k for k in rows[0] if k != 'fold']:
     v = np.array([r[m] for r in rows])
     summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
-  atomic_write_text(workdir / 'cv.json', json.dumps(summary, indent=2) + '\n')
+  atomic_write_text(workdir / 'cv.json', to_json(summary, indent=2) + '\n')
   return summary
 

@@ -21,6 +21,7 @@ from cforce import experiment
 from cforce import train
 from cforce import training
 from cforce.errors import ConfigError
+from cforce.io import to_json
 from cforce.preprocess import history, moments
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -82,12 +83,46 @@ def test_run_resume_identical(data_dir, tmp_path):
   assert step == saved_step
   for a, b in zip(_leaves(restored['params']), _leaves(first['params'])):
     np.testing.assert_array_equal(a, b)
-  resumed, _ = training.train(experiment.resolve_config(config), tmp_path / 'resumed')
+  resumed, _ = training.train(experiment.resolve_config(config), tmp_path / 'resumed', allow_changes=True)
   assert int(resumed['step']) == int(straight['step']) == 2 * saved_step
   for a, b in zip(_leaves(resumed['params']), _leaves(straight['params'])):
     np.testing.assert_array_equal(a, b)
   log2 = [json.loads(l) for l in (tmp_path / 'resumed' / 'metrics.jsonl').read_text().splitlines()]
   assert [r['step'] for r in log2] == [r['step'] for r in log]
+
+
+def test_a_rerun_with_another_config_is_refused_and_changes_nothing(data_dir, tmp_path, capsys):
+  run = tmp_path / 'run'
+  training.train(experiment.resolve_config(_config(data_dir, epochs=1)), run)
+  saved = (run / 'config.json').read_bytes()
+  log = (run / 'metrics.jsonl').read_bytes()
+  for field, value in (('seed', 1), ('optim.learning_rate', 0.1), ('model.shape_dense', 32)):
+    c = _config(data_dir, epochs=1)
+    section, _, name = field.rpartition('.')
+    (c[section] if section else c)[name] = value
+    with pytest.raises(ConfigError, match=field.replace('.', r'\.') + '.*new --workdir'):
+      training.train(experiment.resolve_config(c), run, allow_changes=True)
+    assert (run / 'config.json').read_bytes() == saved and (run / 'metrics.jsonl').read_bytes() == log
+  more = experiment.resolve_config(_config(data_dir, epochs=2))
+  with pytest.raises(ConfigError, match='train.epochs.*--allow_changes'):
+    training.train(more, run)
+  assert (run / 'config.json').read_bytes() == saved
+  # A kill after an epoch's log line and before its checkpoint: the line is there, the checkpoint not.
+  with open(run / 'metrics.jsonl', 'a') as f:
+    f.write(json.dumps({'epoch': 2, 'step': 999, 'train_loss': 1.0}) + '\n{"epoch": 3, "st')
+  state, _ = training.train(more, run, allow_changes=True)
+  lines = [json.loads(l) for l in (run / 'metrics.jsonl').read_text().splitlines()]
+  assert [r['epoch'] for r in lines] == [1, 2] and lines[1]['step'] == int(state['step']) != 999
+  assert json.loads((run / 'config.json').read_text())['train']['epochs'] == 2
+  c = _config(data_dir, epochs=3)
+  c.optim.schedule = 'warmup_cosine'
+  with pytest.raises(ConfigError, match='new --workdir'):  # the schedule's length is part of the run
+    training.train(experiment.resolve_config(c), run, allow_changes=True)
+
+
+def test_strict_json_writes_null_for_non_finite_numbers():
+  text = to_json({'mae': float('nan'), 'x': [1.0, float('inf')], 'ok': 0.5})
+  assert json.loads(text) == {'mae': None, 'x': [1.0, None], 'ok': 0.5} and 'NaN' not in text
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsys, monkeypatch):
@@ -97,7 +132,14 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsy
   good = _leaves(state['params'])
   args = ['cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_shape'),
           '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
-          '--config.train.epochs=2', '--config.loss.alpha=nan']
+          '--config.train.epochs=2', '--allow_changes']
+  make_step = training.make_train_step
+
+  def poisoned(model, tx, config):  # the second epoch's loss weights become NaN
+    step = make_step(model, tx, config)
+    return lambda state, batch, alpha, beta: step(state, batch, alpha * jnp.nan, beta)
+
+  monkeypatch.setattr(training, 'make_train_step', poisoned)
   capsys.readouterr()
   assert train.main(args) == 2
   err = capsys.readouterr().err.strip().splitlines()
@@ -117,6 +159,11 @@ def test_checkpoint_from_another_model_is_refused(data_dir, tmp_path):
   training.train(experiment.resolve_config(_config(data_dir, epochs=1)), workdir)
   other = _config(data_dir, epochs=2)
   other.model.head = (12, 8)
+  saved = (workdir / 'config.json').read_bytes()
+  with pytest.raises(ConfigError, match='model.head.*new --workdir'):  # refused before anything is written
+    training.train(experiment.resolve_config(other), workdir)
+  assert (workdir / 'config.json').read_bytes() == saved
+  (workdir / 'config.json').unlink()  # without its config, the checkpoint itself still refuses
   with pytest.raises(CheckpointError, match='another model'):
     training.train(experiment.resolve_config(other), workdir)
 
