@@ -47,6 +47,7 @@ import numpy as np
 import tqdm
 
 import cforce
+from cforce import lock
 from cforce.data import dataset
 from cforce.data import recording as recording_lib
 from cforce.errors import ConfigError, cli_main
@@ -295,6 +296,24 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     RecordingError: the first invalid recording (all are validated before any is processed).
     ConfigError: an unknown or invalid parameter.
   """
+  out = pathlib.Path(out_dir)
+  # Beside the dataset, not in it: --force deletes and rebuilds the dataset's folder.
+  with lock.exclusive(out.absolute().parent / f".{out.name}{lock.LOCK_NAME}", "dataset"):
+    return _prepare(raw_dir, out_dir, image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
+                    flow_scale=flow_scale, seed=seed, vibe_params=vibe_params, tvl1_params=tvl1_params,
+                    tip_angle_params=tip_angle_params, shape_params=shape_params, keep_cache=keep_cache,
+                    force=force, progress=progress)
+
+
+def _prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_size: int = 224,
+             flow_stack: int = 1, flow_bound: float = flow_encoding.DEFAULT_BOUND,
+             flow_scale: float = 1.0, seed: int = 0,
+             vibe_params: Mapping[str, Any] | None = None,
+             tvl1_params: Mapping[str, Any] | None = None,
+             tip_angle_params: Mapping[str, Any] | None = None,
+             shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
+             force: bool = False, progress: bool = True) -> pathlib.Path:
+  """The body of `prepare`, run under its lock."""
   raw_dir, out_dir = pathlib.Path(raw_dir).resolve(), pathlib.Path(out_dir)
   params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                        flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,

@@ -22,7 +22,7 @@ with the differing fields listed. Only the run's length and logging (`cforce.tra
 epochs or steps under a constant schedule, evaluation, logging and checkpoint-keeping fields) may change
 on resume, and only with `--allow_changes`. An epoch's metrics line is written before its checkpoint, and
 a resumed run drops lines after the checkpoint it resumes from, so the log never loses or repeats an
-epoch.
+epoch. A second `cforce.train` on the same run directory while one runs is refused (`cforce.lock`).
 
 `--folds` trains every cross-validation fold (data.split='kfold') in DIR/fold<k> and reports the mean ±
 std of the test metrics in DIR/cv.json.

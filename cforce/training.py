@@ -30,6 +30,7 @@ from tqdm import tqdm
 from cforce import checkpoint as ckpt_lib
 from cforce import evaluation
 from cforce import experiment
+from cforce import lock
 from cforce import losses
 from cforce.errors import CforceError, ConfigError
 from cforce.io import atomic_write_text, to_json
@@ -252,6 +253,12 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   """
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
+  with lock.exclusive(workdir / lock.LOCK_NAME, 'run directory'):
+    return _train(config, workdir, data, allow_changes)
+
+
+def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[State, experiment.Data]:
+  """The body of `train`, run under the run directory's lock."""
   if check_rerun(workdir, config, allow_changes):
     ckpt_lib.save_config(workdir, config)
   data = data or experiment.load_data(config)
