@@ -17,6 +17,7 @@ and the predict function — what `cforce.train`, `cforce.evaluate`, `cforce.swe
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import pathlib
 import sys
@@ -70,6 +71,9 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('train.epochs', c.train.epochs >= 1, '≥ 1'),
       ('optim.learning_rate', c.optim.learning_rate > 0, '> 0'),
       ('data.flow_stack', d.flow_stack >= 1, '≥ 1'),
+      ('train.keep_checkpoints', c.train.keep_checkpoints >= 1, '≥ 1'),
+      ('loss.alpha', math.isfinite(c.loss.alpha) and c.loss.alpha >= 0, 'a finite number ≥ 0'),
+      ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
       ('train.window', not (c.model.get('geometry_history', False) and c.train.get('window', 0) > 0),
        '0 with model.geometry_history (the history is relative to a sequence\'s first frame, which a '
        'random window cuts off)'),
@@ -125,6 +129,10 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
   data_dir = ensure_dataset(config.data)
   examples = dataset.read_all(data_dir)
   info = dataset.dataset_info(data_dir)
+  for field in ('image_size', 'flow_stack'):
+    if field in info and int(info[field]) != int(config.data[field]):
+      raise ConfigError(f'data.{field}: {config.data[field]}, but the dataset at {data_dir} was prepared with '
+                        f'{info[field]}; prepare it again or point data.dir elsewhere')
   split = pipeline.make_split(examples, config.data, config.seed)
   mods = tuple(config.model.modalities)
   geometry = bool(config.model.get('use_geometry', False))

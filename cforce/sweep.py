@@ -46,6 +46,12 @@ def grid_points(alphas: Sequence[float], betas: Sequence[float]) -> list[tuple[f
   """The (α, β) grid in α-major order."""
   if not alphas or not betas:
     raise ConfigError('sweep: the α and β lists must not be empty')
+  bad_a = [a for a in alphas if not (math.isfinite(float(a)) and float(a) >= 0)]
+  bad_b = [b for b in betas if not (math.isfinite(float(b)) and float(b) > 0)]
+  if bad_a:
+    raise ConfigError(f'--alpha: the MSLE weight α must be ≥ 0, got {bad_a[0]:g}')
+  if bad_b:
+    raise ConfigError(f'--beta: the MSLE offset β must be > 0 N (log(|F| + β) needs it), got {bad_b[0]:g}')
   return [(float(a), float(b)) for a in alphas for b in betas]
 
 

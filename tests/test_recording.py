@@ -150,6 +150,22 @@ def test_truncated_force_log(written):
   _expect(path, "truncated", "force.csv")
 
 
+def test_force_log_cut_inside_its_last_number(written):
+  path, _ = written
+  text = (path / "force.csv").read_text()
+  (path / "force.csv").write_text(text.rstrip("\n")[:-3])  # still three numbers, the last one cut
+  _expect(path, "looks cut short", "force.csv")
+
+
+def test_implausible_force_magnitude_names_the_unit(written):
+  path, _ = written
+  lines = (path / "force.csv").read_text().splitlines()
+  t, fx, fz = lines[20].split(",")
+  lines[20] = f"{t},{float(fx) * 1e6},{fz}"  # one row in micro-newtons' numbers
+  (path / "force.csv").write_text("\n".join(lines) + "\n")
+  _expect(path, "must be in newtons", "force.csv")
+
+
 def test_malformed_force_log(written):
   path, _ = written
   lines = (path / "force.csv").read_text().splitlines()

@@ -6,6 +6,7 @@ import sys
 
 import jax
 import numpy as np
+import pytest
 
 import tinydata
 from cforce import experiment
@@ -48,3 +49,11 @@ def test_vmapped_equals_sequential(tmp_path):
   assert saved['rows'] == json.loads(json.dumps(rows))
   assert (tmp_path / 'sweep' / 'results.md').read_text().count('\n') == 2 + 4
   np.testing.assert_allclose(rows[2]['val_mae'], vm[2]['val_mae'], rtol=1e-5)
+
+
+def test_grid_values_out_of_range_are_refused():
+  from cforce.errors import ConfigError  # pylint: disable=g-import-not-at-top
+  with pytest.raises(ConfigError, match='--alpha.*≥ 0, got -1'):
+    sweep.grid_points([-1.0], [2.75])
+  with pytest.raises(ConfigError, match='--beta.*> 0 N'):
+    sweep.grid_points([0.0], [0.0])

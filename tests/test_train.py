@@ -120,6 +120,20 @@ def test_a_rerun_with_another_config_is_refused_and_changes_nothing(data_dir, tm
     training.train(experiment.resolve_config(c), run, allow_changes=True)
 
 
+def test_out_of_range_fields_and_a_dataset_of_another_size_are_refused(data_dir):
+  for field, value in (('train.keep_checkpoints', -5), ('loss.alpha', -1.0), ('loss.beta', 0.0),
+                       ('loss.alpha', float('nan'))):
+    c = _config(data_dir)
+    section, name = field.split('.')
+    c[section][name] = value
+    with pytest.raises(ConfigError, match=field):
+      experiment.resolve_config(c)
+  c = _config(data_dir)
+  c.data.image_size = 32  # the tiny dataset is 16 px
+  with pytest.raises(ConfigError, match='data.image_size: 32, but the dataset .* was prepared with 16'):
+    experiment.load_data(experiment.resolve_config(c))
+
+
 def test_strict_json_writes_null_for_non_finite_numbers():
   text = to_json({'mae': float('nan'), 'x': [1.0, float('inf')], 'ok': 0.5})
   assert json.loads(text) == {'mae': None, 'x': [1.0, None], 'ok': 0.5} and 'NaN' not in text

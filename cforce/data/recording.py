@@ -44,6 +44,12 @@ _VIDEO_EXTS = (".mkv", ".avi", ".mp4", ".mov", ".webm", ".nut")
 _PNG_NAME = re.compile(r"^(\d+)\.png$")
 
 
+# Above this the force log is refused: contact forces at an ablation catheter's tip stay well under
+# 1 N (the paper's rig spans about ±0.6 N; clinical targets are 0.1–0.4 N), so tens of "newtons" mean a
+# log in another unit (mN, grams-force), which would otherwise train to a flat loss without a word.
+MAX_PLAUSIBLE_FORCE_N = 10.0
+
+
 @dataclasses.dataclass(frozen=True)
 class Recording:
   """One validated sequence.
@@ -215,11 +221,16 @@ def _read_csv(path: pathlib.Path, columns: tuple[str, ...]) -> np.ndarray:
   if not path.exists():
     raise RecordingError(path, "missing")
   try:
-    lines = path.read_text().splitlines()
+    text = path.read_text()
   except (OSError, UnicodeDecodeError) as e:
     raise RecordingError(path, f"unreadable ({e.__class__.__name__})") from None
+  lines = text.splitlines()
   if not lines:
     raise RecordingError(path, "empty file")
+  if len(lines) > 1 and not text.endswith(("\n", "\r")):
+    # A log cut inside its last number still parses; a complete file ends its last row.
+    raise RecordingError(path, f"line {len(lines)} has no line end: the file looks cut short (if that row "
+                         "is complete, end the file with a newline)")
   header = tuple(c.strip().lower() for c in lines[0].split(","))
   if header != columns:
     raise RecordingError(path, f"header is {','.join(header)!r}, expected {','.join(columns)!r}")
@@ -294,6 +305,12 @@ def load_recording(path) -> Recording:
   if not np.all(np.isfinite(log_f)):
     row = int(np.argmax(~np.all(np.isfinite(log_f), axis=1)))
     raise RecordingError(force_path, f"NaN or inf force at line {row + 2}")
+  peak = np.abs(log_f).max(axis=1)
+  if peak.max() > MAX_PLAUSIBLE_FORCE_N:
+    row = int(np.argmax(peak > MAX_PLAUSIBLE_FORCE_N))
+    raise RecordingError(force_path, f"|force| of {peak[row]:.4g} N at line {row + 2}: a catheter's contact "
+                         f"force stays below a few N (limit {MAX_PLAUSIBLE_FORCE_N:g} N) — is the log in mN "
+                         "or grams? it must be in newtons")
   half_period = 0.5 * float(np.median(np.diff(log_t))) if log_t.size > 1 else 0.0
   if log_t[0] > frame_times[0] + half_period or log_t[-1] < frame_times[-1] - half_period:
     raise RecordingError(force_path, f"force log covers {log_t[0]:.3f}-{log_t[-1]:.3f} s but frames "
