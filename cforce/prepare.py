@@ -50,7 +50,7 @@ import cforce
 from cforce import lock
 from cforce.data import dataset
 from cforce.data import recording as recording_lib
-from cforce.errors import ConfigError, cli_main
+from cforce.errors import ConfigError, RecordingError, cli_main
 from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
 from cforce.preprocess import frames as frames_lib
 
@@ -270,7 +270,7 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
             tvl1_params: Mapping[str, Any] | None = None,
             tip_angle_params: Mapping[str, Any] | None = None,
             shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
-            force: bool = False, progress: bool = True) -> pathlib.Path:
+            force: bool = False, progress: bool = True, skip_bad: bool = False) -> pathlib.Path:
   """Builds (or finds) the prepared dataset of the recordings in raw_dir.
 
   Args:
@@ -288,12 +288,15 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
       reuse the finished ones); False deletes it.
     force: rebuild even when a finished dataset with the same parameters is there.
     progress: tqdm bars over recordings and flow frames.
+    skip_bad: leave out, and list on stderr, folders under raw_dir that are not valid recordings
+      (default: stop at the first, so the dataset never shrinks without a word).
 
   Returns:
     out_dir as a Path; read it with cforce.data.dataset.read_all(out_dir).
 
   Raises:
-    RecordingError: the first invalid recording (all are validated before any is processed).
+    RecordingError: the first invalid recording or non-recording folder (all are validated before any
+      is processed); with `skip_bad` those are left out, each named on stderr, instead.
     ConfigError: an unknown or invalid parameter.
   """
   out = pathlib.Path(out_dir)
@@ -302,7 +305,7 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     return _prepare(raw_dir, out_dir, image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                     flow_scale=flow_scale, seed=seed, vibe_params=vibe_params, tvl1_params=tvl1_params,
                     tip_angle_params=tip_angle_params, shape_params=shape_params, keep_cache=keep_cache,
-                    force=force, progress=progress)
+                    force=force, progress=progress, skip_bad=skip_bad)
 
 
 def _prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_size: int = 224,
@@ -312,14 +315,25 @@ def _prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_si
              tvl1_params: Mapping[str, Any] | None = None,
              tip_angle_params: Mapping[str, Any] | None = None,
              shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
-             force: bool = False, progress: bool = True) -> pathlib.Path:
+             force: bool = False, progress: bool = True, skip_bad: bool = False) -> pathlib.Path:
   """The body of `prepare`, run under its lock."""
   raw_dir, out_dir = pathlib.Path(raw_dir).resolve(), pathlib.Path(out_dir)
   params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                        flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,
                        tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
                        shape_params=shape_params)
-  rec_dirs = recording_lib.list_recordings(raw_dir)
+  rec_dirs = recording_lib.list_recordings(raw_dir, skip_bad=skip_bad)
+  if skip_bad:  # leave out the recordings that do not validate, and say which and why
+    good = []
+    for p in rec_dirs:
+      try:
+        recording_lib.load_recording(p)
+        good.append(p)
+      except RecordingError as e:
+        print(f"cforce: skipping {p.name}: {e}", file=sys.stderr)
+    if not good:
+      raise RecordingError(raw_dir, "no valid recording left after skipping the bad ones")
+    rec_dirs = good
   prints = {p.name: fingerprint(p) for p in rec_dirs}
   identity = {"params": params, "recordings": prints}
   identity_digest = _digest(identity)
@@ -417,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(f"--{group}", action="append", metavar="KEY=VALUE",
                         help=f"override a {group} parameter (repeatable)")
   parser.add_argument("--force", action="store_true", help="rebuild even if up to date")
+  parser.add_argument("--skip-bad", action="store_true",
+                      help="leave out (and list) folders that are not valid recordings instead of stopping")
   parser.add_argument("--drop-cache", action="store_true",
                       help="delete the per-recording cache after a successful build")
   parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -428,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
                 tvl1_params=_key_values(args.tvl1, "--tvl1"),
                 tip_angle_params=_key_values(args.tip_angle, "--tip-angle"),
                 shape_params=_key_values(args.shape, "--shape"), keep_cache=not args.drop_cache,
-                force=args.force, progress=not args.no_progress)
+                force=args.force, progress=not args.no_progress, skip_bad=args.skip_bad)
   info = dataset.dataset_info(out)
   print(f"dataset {dataset.version_dir(out)}: {info['num_sequences']} sequences, "
         f"{info['num_frames']} frames, S={info['image_size']} "

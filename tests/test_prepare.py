@@ -206,6 +206,30 @@ def test_bad_recording_stops_before_any_work(raw, tmp_path, monkeypatch):
   assert not dataset.is_complete(tmp_path / "ds")
 
 
+def test_every_folder_is_used_or_reported(raw, tmp_path, capsys):
+  """A folder without meta.json beside good recordings stops the build (it used to shrink the dataset
+  silently); --skip-bad leaves it and an invalid recording out, and lists both."""
+  mixed = tmp_path / "raw"
+  for name in ("seq_a", "seq_b", "seq_c"):
+    src = raw / ("seq_a" if name == "seq_c" else name)
+    for f in src.rglob("*"):
+      if f.is_file():
+        dst = mixed / name / f.relative_to(src)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(f.read_bytes())
+  (mixed / "seq_b" / "meta.json").unlink()
+  force = mixed / "seq_c" / "force.csv"
+  force.write_text(force.read_text().rstrip("\n")[:-2])  # cut inside its last number
+  with pytest.raises(RecordingError, match="seq_b: a folder without meta.json"):
+    prep.prepare(mixed, tmp_path / "ds", **OPTS)
+  assert not (tmp_path / "ds").exists()
+  capsys.readouterr()
+  out = prep.prepare(mixed, tmp_path / "ds", skip_bad=True, **OPTS)
+  err = capsys.readouterr().err
+  assert "seq_b" in err and "skipping seq_c" in err and "cut short" in err
+  assert [e["name"] for e in dataset.read_all(out)] == ["seq_a"]
+
+
 def test_unknown_parameter_is_a_config_error(raw, tmp_path, capsys):
   rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"), "--tvl1", "warpz=3",
                             "--no-progress"])

@@ -220,8 +220,13 @@ def test_missing_folder(tmp_path):
 def test_list_recordings(tmp_path):
   for name in ("b", "a"):
     rec_lib.write_recording(tmp_path / name, **_sample())
-  (tmp_path / "not_a_recording").mkdir()
+  (tmp_path / ".hidden").mkdir()
+  (tmp_path / "stats.json").write_text("{}")  # files beside the recordings are not folders
   assert [p.name for p in rec_lib.list_recordings(tmp_path)] == ["a", "b"]
+  (tmp_path / "not_a_recording").mkdir()
+  with pytest.raises(RecordingError, match="not_a_recording: a folder without meta.json"):
+    rec_lib.list_recordings(tmp_path)
+  assert [p.name for p in rec_lib.list_recordings(tmp_path, skip_bad=True)] == ["a", "b"]
   with pytest.raises(RecordingError, match="holds no recording"):
     rec_lib.list_recordings(tmp_path / "not_a_recording")
 

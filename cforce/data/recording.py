@@ -24,6 +24,7 @@ import json
 import os
 import pathlib
 import re
+import sys
 import shutil
 import tempfile
 import zipfile
@@ -160,12 +161,25 @@ def is_recording(path) -> bool:
   return path.is_dir() and (path / META).exists() and not path.name.startswith(".")
 
 
-def list_recordings(root) -> list[pathlib.Path]:
-  """Sorted sub-folders of `root` that hold a recording (a meta.json); hidden folders skipped."""
+def list_recordings(root, skip_bad: bool = False) -> list[pathlib.Path]:
+  """Sorted sub-folders of `root` that hold a recording (a meta.json); hidden folders are skipped.
+
+  Every other visible sub-folder is refused (a recording that lost its meta.json would otherwise
+  shrink the dataset without a word), unless `skip_bad`, which leaves them out and says which.
+  """
   root = pathlib.Path(root)
   if not root.is_dir():
     raise RecordingError(root, "no such folder of recordings")
-  found = sorted(p for p in root.iterdir() if is_recording(p))
+  folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+  found = [p for p in folders if is_recording(p)]
+  bad = [p for p in folders if not is_recording(p)]
+  if bad and not skip_bad:
+    more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+    raise RecordingError(bad[0], f"a folder without {META}, so not a recording{more}; remove it, or pass "
+                         "--skip-bad to leave such folders out")
+  if bad:
+    print(f"cforce: skipping {len(bad)} folder(s) of {root} without {META}: "
+          f"{', '.join(p.name for p in bad)}", file=sys.stderr)
   if not found:
     raise RecordingError(root, f"holds no recording folders (none with a {META})")
   return found
@@ -369,7 +383,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  import sys
-
   from cforce.errors import cli_main
   sys.exit(cli_main(main)())
