@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import sys
 from typing import Any
 
 import jax
@@ -85,6 +86,26 @@ def check_same_tree(saved, expected, where: str) -> None:
                             'the model — it was written by another model')
 
 
+class _Damaged(Exception):
+  """A checkpoint step whose files cannot be read."""
+
+  def __init__(self, where: str, error: BaseException):
+    super().__init__(where)
+    self.where = where
+    lines = str(error).strip().splitlines()
+    self.reason = f'{type(error).__name__}: {lines[0][:160]}' if lines else type(error).__name__
+
+
+def _move_aside(step_dir: pathlib.Path) -> None:
+  """Renames a damaged step folder out of Orbax's sight (kept for inspection, not deleted)."""
+  target = step_dir.with_name(f'{step_dir.name}.damaged')
+  n = 1
+  while target.exists():
+    target, n = step_dir.with_name(f'{step_dir.name}.damaged{n}'), n + 1
+  if step_dir.exists():
+    step_dir.rename(target)
+
+
 class Checkpoints:
   """Latest-N and best-by-validation-MAE checkpoints of one run directory."""
 
@@ -111,7 +132,14 @@ class Checkpoints:
     return sorted(set(self._latest.all_steps()) | set(self._best.all_steps()))
 
   def save(self, step: int, state: Any, *, metrics: dict | None = None, is_best: bool = False) -> None:
-    """Saves `state` as the latest checkpoint at `step` (and as the best one when `is_best`)."""
+    """Saves `state` as the latest checkpoint at `step` (and as the best one when `is_best`).
+
+    A checkpoint already at `step` (a step trained again after a fallback past a damaged one) is
+    replaced.
+    """
+    for mgr, wanted in ((self._latest, True), (self._best, is_best)):
+      if wanted and step in mgr.all_steps():
+        mgr.delete(step)
     self._latest.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
     if is_best:
       self._best.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
@@ -139,26 +167,57 @@ class Checkpoints:
       raise CheckpointError(f'{mgr.directory}: no {which} checkpoint')
     return mgr, step
 
-  def restore(self, template: Any, which: str | int = 'latest') -> tuple[Any, int]:
-    """Restores into `template`'s structure (arrays or ShapeDtypeStructs); returns (state, step)."""
-    mgr, step = self._manager_for(which)
+  def _restore_one(self, mgr: ocp.CheckpointManager, step: int, template: Any) -> Any:
+    """One checkpoint, checked against `template`'s params first (None: as saved). Raises
+    CheckpointError for another model's checkpoint and _Damaged for one that cannot be read."""
     where = f'{mgr.directory}/{step}'
-    saved = mgr.item_metadata(step)
+    try:
+      saved = mgr.item_metadata(step)
+    except Exception as e:  # pylint: disable=broad-except  (Orbax raises many kinds on damaged files)
+      raise _Damaged(where, e) from None
     saved = getattr(saved, 'tree', saved)
     if isinstance(template, dict) and 'params' in template:
       if not isinstance(saved, dict) or 'params' not in saved:
-        raise CheckpointError(f'{where}: checkpoint holds no params')
+        raise _Damaged(where, ValueError('holds no params'))
       check_same_tree(saved['params'], template['params'], where)
     try:
-      state = mgr.restore(step, args=ocp.args.StandardRestore(template))
-    except ValueError as e:
-      raise CheckpointError(f'{where}: cannot restore ({str(e).splitlines()[0]})') from None
-    return state, step
+      return mgr.restore(step, args=ocp.args.StandardRestore(template))
+    except Exception as e:  # pylint: disable=broad-except
+      raise _Damaged(where, e) from None
+
+  def _restore(self, which: str | int, template: Any) -> tuple[Any, int]:
+    """'latest' falls back to the newest intact checkpoint, with a warning naming each damaged one,
+    which is moved aside (`<step>.damaged`) so that training can write that step again; 'best' or a
+    step number that cannot be read is one CheckpointError naming it and the steps available."""
+    mgr, step = self._manager_for(which)
+    candidates = sorted(mgr.all_steps(), reverse=True) if which == 'latest' else [step]
+    damaged = []
+    for s in candidates:
+      try:
+        state = self._restore_one(mgr, s, template)
+      except _Damaged as e:
+        damaged.append(e)
+        continue
+      for d in damaged:
+        print(f'cforce: WARNING: checkpoint {d.where} is damaged ({d.reason}); moved aside, using step {s}',
+              file=sys.stderr)
+        _move_aside(pathlib.Path(d.where))
+      if damaged:
+        mgr.reload()
+      return state, s
+    first = damaged[0]
+    raise CheckpointError(f'{first.where}: damaged checkpoint ({first.reason}); '
+                          f'{"no intact one left" if which == "latest" else "available: " + str(self.all_steps())}'
+                          f'{" in " + str(mgr.directory) if which == "latest" else " (try --checkpoint latest or a step)"}')
+
+  def restore(self, template: Any, which: str | int = 'latest') -> tuple[Any, int]:
+    """Restores into `template`'s structure (arrays or ShapeDtypeStructs); returns (state, step).
+    A damaged 'latest' falls back to the newest intact checkpoint (see `_restore`)."""
+    return self._restore(which, template)
 
   def restore_raw(self, which: str | int = 'best') -> tuple[Any, int]:
     """Restores a checkpoint as saved (NumPy leaves), without a template; returns (state, step)."""
-    mgr, step = self._manager_for(which)
-    return mgr.restore(step, args=ocp.args.StandardRestore(None)), step
+    return self._restore(which, None)
 
   def close(self) -> None:
     self._latest.close()
