@@ -299,29 +299,20 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
       is processed); with `skip_bad` those are left out, each named on stderr, instead.
     ConfigError: an unknown or invalid parameter.
   """
-  out = pathlib.Path(out_dir)
-  # Beside the dataset, not in it: --force deletes and rebuilds the dataset's folder.
-  with lock.exclusive(out.absolute().parent / f".{out.name}{lock.LOCK_NAME}", "dataset"):
-    return _prepare(raw_dir, out_dir, image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
-                    flow_scale=flow_scale, seed=seed, vibe_params=vibe_params, tvl1_params=tvl1_params,
-                    tip_angle_params=tip_angle_params, shape_params=shape_params, keep_cache=keep_cache,
-                    force=force, progress=progress, skip_bad=skip_bad)
-
-
-def _prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_size: int = 224,
-             flow_stack: int = 1, flow_bound: float = flow_encoding.DEFAULT_BOUND,
-             flow_scale: float = 1.0, seed: int = 0,
-             vibe_params: Mapping[str, Any] | None = None,
-             tvl1_params: Mapping[str, Any] | None = None,
-             tip_angle_params: Mapping[str, Any] | None = None,
-             shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
-             force: bool = False, progress: bool = True, skip_bad: bool = False) -> pathlib.Path:
-  """The body of `prepare`, run under its lock."""
-  raw_dir, out_dir = pathlib.Path(raw_dir).resolve(), pathlib.Path(out_dir)
   params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                        flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,
                        tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
                        shape_params=shape_params)
+  out = pathlib.Path(out_dir)
+  # Beside the dataset, not in it: --force deletes and rebuilds the dataset's folder.
+  with lock.exclusive(out.absolute().parent / f".{out.name}{lock.LOCK_NAME}", "dataset"):
+    return _build(pathlib.Path(raw_dir).resolve(), out, params, keep_cache=keep_cache, force=force,
+                  progress=progress, skip_bad=skip_bad)
+
+
+def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, Any], *, keep_cache: bool,
+           force: bool, progress: bool, skip_bad: bool) -> pathlib.Path:
+  """The body of `prepare` (parameters from `make_params`), run under the dataset's lock."""
   rec_dirs = recording_lib.list_recordings(raw_dir, skip_bad=skip_bad)
   if skip_bad:  # leave out the recordings that do not validate, and say which and why
     good = []
