@@ -135,7 +135,6 @@ def load_run(workdir: str | os.PathLike, checkpoint: str | int = 'best') -> Run:
   if not has_any:
     raise CheckpointError(f'{workdir}: no checkpoint to stream (train the run first)')
   variables, step = experiment.restore_variables(workdir, config, model, batch, checkpoint)
-  inputs = experiment.model_inputs(batch, config.model)
   carry0 = jax.jit(lambda b: model.init({'params': jax.random.PRNGKey(0)}, experiment.model_inputs(b, config.model),
                                         b['mask'], train=False)['carry'])(batch)
   model_cfg = config.model
@@ -145,7 +144,6 @@ def load_run(workdir: str | os.PathLike, checkpoint: str | int = 'best') -> Run:
                              train=False, mutable=['carry'])
     return force, new['carry']
 
-  del inputs
   return Run(workdir=workdir, config=config, params=params, model=model, variables=variables, carry0=carry0,
              checkpoint_step=int(step), backbones=backbones, network_step=jax.jit(network))
 
@@ -192,10 +190,13 @@ def init(run: Run, first_frame: np.ndarray, meta: Mapping[str, Any], *, backgrou
 
 
 def _timed(timings: dict | None, name: str, fn):
+  """fn(); with `timings`, waits for its result and adds its seconds under `name` (otherwise the
+  stages stay asynchronous)."""
+  if timings is None:
+    return fn()
   t0 = time.perf_counter()
   out = jax.block_until_ready(fn())
-  if timings is not None:
-    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+  timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
   return out
 
 
@@ -215,15 +216,19 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
   t = state['t']
   if t >= len(state['keys']):
     state['keys'] = jax.random.split(state['step_key'], (t // _KEY_CHUNK + 1) * _KEY_CHUNK)
-  vibe_state, mask = _timed(timings, 'vibe', lambda: frames_lib.vibe_step(state['vibe'], frame, state['keys'][t]))
-  state['vibe'] = vibe_state
-  opts = {k: p['shape'][k] for k in ('method', 'antialias') if k in p['shape']}
-  image = np.asarray(_timed(timings, 'shape', lambda: shape.masked_frame(frame, mask, state['box_arr'], s, **opts)))
-  res = _timed(timings, 'tip_angle', lambda: tip_angle.tip_angle(
-      frame, state['meta']['tissue_angle_deg'], state['meta']['mm_per_px'], **p['tip_angle']))
-  if bool(res.valid):
-    state['angle'] = float(res.angle_deg)
-  angle = 0.0 if state['angle'] is None else state['angle']
+  # The shape image, tip angle and moments feed the shape stream only: a flow-only network skips them.
+  image, angle, geometry = None, 0.0, np.zeros((1, 1, 6), np.float32)
+  if 'shape' in cfg.model.modalities:
+    vibe_state, mask = _timed(timings, 'vibe', lambda: frames_lib.vibe_step(state['vibe'], frame, state['keys'][t]))
+    state['vibe'] = vibe_state
+    opts = {k: p['shape'][k] for k in ('method', 'antialias') if k in p['shape']}
+    image = np.asarray(_timed(timings, 'shape', lambda: shape.masked_frame(frame, mask, state['box_arr'], s, **opts)))
+    res = _timed(timings, 'tip_angle', lambda: tip_angle.tip_angle(
+        frame, state['meta']['tissue_angle_deg'], state['meta']['mm_per_px'], **p['tip_angle']))
+    if bool(res.valid):
+      state['angle'] = float(res.angle_deg)
+    angle = 0.0 if state['angle'] is None else state['angle']
+    geometry = moments.shape_moments(image[None])[None]
 
   def flow():
     gray = frames_lib.flow_gray(frame, state['grid'])
@@ -235,15 +240,13 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
                                     p['shape'].get('method', 'linear'), bool(p['shape'].get('antialias', True)))
     return gray, code
 
-  gray, code = _timed(timings, 'flow', flow) if 'flow' in cfg.model.modalities else (None, None)
-  state['prev_gray'] = gray
-  if code is not None:
+  raw = {'shape': image}
+  if 'flow' in cfg.model.modalities:
+    state['prev_gray'], code = _timed(timings, 'flow', flow)
     state['flow_ring'] = np.concatenate([state['flow_ring'][1:], np.asarray(code)[None]])
-  flow_input = np.concatenate(list(state['flow_ring']), axis=-1)  # (S, S, 2L), oldest first
+    raw['flow'] = np.concatenate(list(state['flow_ring']), axis=-1)  # (S, S, 2L), oldest first
 
-  batch = {'angle': np.full((1, 1), angle, np.float32), 'mask': np.ones((1, 1), bool),
-           'geometry': moments.shape_moments(image[None])[None]}
-  raw = {'shape': image, 'flow': flow_input}
+  batch = {'angle': np.full((1, 1), angle, np.float32), 'mask': np.ones((1, 1), bool), 'geometry': geometry}
   for m in cfg.model.modalities:
     if m in run.backbones:
       apply, variables = run.backbones[m]
