@@ -14,7 +14,8 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            resolution factor at prepare time; 1.0 = full frames as the paper),
                            data.tvl1 (cforce.preprocess.tvl1.tvl1_flow keyword overrides; {} = paper)
   data.split 'paper' | 'kfold', data.paper_test_each (4 longest + 4 shortest), data.num_folds,
-  data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches
+  data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches,
+  data.train_sequences     > 0: train on that many of the training split's sequences (learning curves)
   data.features_dir        cached frozen-backbone features; '' = <data.dir>/features
   model.*                  see cforce.models.estimator; model.flow_stack follows data.flow_stack;
                            model.backbone.weights / weights_flow: converted ResNet folders;
@@ -72,6 +73,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.num_folds = 5
   c.data.fold = 0
   c.data.val_fraction = 0.15
+  c.data.train_sequences = 0
   c.data.pad_multiple = 32
   c.data.bucket_batches = 4
   c.data.features_dir = ''
@@ -112,4 +114,59 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.sweep = ml_collections.ConfigDict()
   c.sweep.alpha = (0.0, 1.0, 10.0, 100.0)
   c.sweep.beta = (1.5, 2.75, 5.0)
+  return c
+
+
+def small(name: str) -> ml_collections.ConfigDict:
+  """Table-III network `name` sized to train in about a minute on a laptop CPU, on the 'small' preset.
+
+  What differs from `base(name)`, and why (measured on 48 simulated sequences, 4-fold CV; see the
+  README and docs/results.md):
+    * 32 px images, 2 stacked flow fields, TV-L1 at a quarter of the frame resolution; a frozen,
+      width-16 ResNet18 per stream (random init: no weights to download);
+    * networks that see the shape take the shape moments beside the tip angle (model.use_geometry), with
+      their causal history (model.geometry_history) and a linear path to the output
+      (model.geometry_skip): random-init backbone features carry no usable geometry, and from a few dozen
+      sequences the recurrent layers memorise them instead of learning the deflection relative to the
+      unloaded shape earlier in the sequence. Flow-only networks get none of this: they see flow alone;
+    * every layer scaled down (the only stream of a single-modality network gets the shape stream's
+      sizes), weight decay and dropout: the paper's sizes learn a few dozen sequences by heart;
+    * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, for every
+      row, instead of Table III's constant rates over 40 epochs (about 120 steps here): that many steps
+      is what it takes to fit. The loss (MAE or MAE+MSLE) stays the row's.
+  """
+  c = base(name)
+  d = c.data
+  d.sim_preset = 'small'
+  d.image_size = 32
+  d.flow_stack = 2
+  d.flow_scale = 0.25
+  d.paper_test_each = 2
+  d.val_fraction = 0.2
+  d.pad_multiple = 48          # the small preset's 20–40 frames: one padded length, one compile
+  m = c.model
+  m.backbone.depth = 18
+  m.backbone.width = 16
+  has_shape = 'shape' in m.modalities
+  m.use_geometry = m.geometry_history = m.geometry_skip = has_shape
+  fused = len(m.modalities) > 1
+  m.shape_dense, m.shape_layers = 32, (32, 16)
+  m.flow_dense, m.flow_layers = (16, (16,)) if fused else (32, (32, 16))
+  m.mfn.d_attention = 16
+  m.mfn.d_mem = 8
+  m.mfn.hidden = 8
+  m.head = (32,)
+  m.dropout = 0.2
+  o = c.optim
+  o.schedule = 'warmup_cosine'
+  o.learning_rate = 3e-3      # peak; Table III's constant 1e-4 needs far more steps than this has
+  o.warmup_steps = 50
+  o.clip_norm = 1.0
+  o.weight_decay = 0.1
+  t = c.train
+  t.steps = 1000
+  t.batch_size = 8
+  t.eval_every = 10
+  t.early_stopping_patience = 0  # the best validation checkpoint is kept; a few validation
+                                 # sequences are too few to stop on
   return c

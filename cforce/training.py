@@ -17,7 +17,7 @@ import os
 import pathlib
 import sys
 import time
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -194,10 +194,15 @@ def _flat(d: Mapping, prefix: str = '') -> dict:
 
 
 def config_differences(saved: ml_collections.ConfigDict, config: ml_collections.ConfigDict) -> dict:
-  """{field: (saved value, new value)} of every field where two configs differ, compared as their JSON."""
+  """{field: (saved value, new value)} of every field where two configs differ, compared as their JSON.
+
+  A field the saved config lacks counts as unchanged while the new config has it off (0, False, '',
+  empty): cforce adds options that way, so runs saved before an option existed still resume.
+  """
   a = _flat(json.loads(saved.to_json_best_effort()))
   b = _flat(json.loads(config.to_json_best_effort()))
-  return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+  return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
+          if a.get(k) != b.get(k) and not (k not in a and b[k] in (0, False, '', None, [], {}))}
 
 
 def check_rerun(workdir: pathlib.Path, config: ml_collections.ConfigDict, allow_changes: bool) -> bool:
@@ -355,21 +360,50 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   return out
 
 
-def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, allow_changes: bool = False) -> dict:
-  """Cross-validation: every fold of data.num_folds trained in DIR/fold<k>; mean ± std in DIR/cv.json."""
+def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, allow_changes: bool = False,
+                folds: Sequence[int] | None = None, progress: str = '') -> dict:
+  """Cross-validation: each fold of data.num_folds (or those in `folds`) trained in DIR/fold<k> and
+  evaluated on its test sequences; mean ± std in DIR/cv.json.
+
+  DIR/cv.json is rewritten after every fold, so a rerun reads the folds already finished (with an
+  unchanged config) instead of training them again. Each row holds the fold's test MAE, MSE, RMSE,
+  per-axis MAE, the baselines' MAE and the fold's wall time (s, training and evaluation).
+  """
   workdir = pathlib.Path(workdir)
+  ks = list(range(config.data.num_folds)) if folds is None else [int(k) for k in folds]
+  done = {}
+  if (workdir / 'cv.json').is_file():
+    try:
+      done = {int(r['fold']): r for r in json.loads((workdir / 'cv.json').read_text()).get('folds', [])}
+    except (ValueError, KeyError, TypeError, AttributeError):
+      done = {}  # unreadable: every fold is trained (each resumes from its own checkpoints)
   rows = []
-  for k in range(config.data.num_folds):
+  for k in ks:
     c = ml_collections.ConfigDict(config.to_dict())
     c.data.split, c.data.fold, c.train.evaluate = 'kfold', k, True
-    res = train_and_evaluate(c, workdir / f'fold{k}', allow_changes=allow_changes)
+    fold_dir = workdir / f'fold{k}'
+    if k in done and (fold_dir / ckpt_lib.CONFIG_FILE).is_file() and not config_differences(
+        ckpt_lib.load_config(fold_dir), experiment.resolve_config(c)):
+      rows.append(done[k])
+      continue
+    if progress:
+      print(f'cforce: {progress} fold {k + 1}/{config.data.num_folds}', file=sys.stderr, flush=True)
+    t0 = time.time()
+    res = train_and_evaluate(c, fold_dir, allow_changes=allow_changes)
     t = res['test']
     rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
-                 **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']}})
-  summary = {'folds': rows}
-  for m in [k for k in rows[0] if k != 'fold']:
-    v = np.array([r[m] for r in rows])
-    summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+                 **{f'{a}_mae': t[a]['mae'] for a in ('x', 'z')},
+                 **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']},
+                 'wall_s': time.time() - t0})
+    atomic_write_text(workdir / 'cv.json', to_json(_fold_summary(rows), indent=2) + '\n')
+  summary = _fold_summary(rows)
   atomic_write_text(workdir / 'cv.json', to_json(summary, indent=2) + '\n')
   return summary
 
+
+def _fold_summary(rows: list[dict]) -> dict:
+  summary = {'folds': rows}
+  for m in [k for k in rows[0] if k != 'fold']:
+    v = np.array([r[m] for r in rows], np.float64)
+    summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+  return summary

@@ -7,7 +7,8 @@ a quarter of the frame resolution), caches the features of a frozen, narrow ResN
 weights to download), trains a scaled-down lstm_mfn and evaluates the best checkpoint on the 2 longest
 + 2 shortest sequences (runs/demo/eval/), beside the median and ridge baselines.
 
-What differs from Table III, and why (measured on 48 simulated sequences, 4-fold CV; see README):
+The sizes, inputs and schedule are `cforce.configs.small('lstm_mfn')`. What differs from Table III,
+and why (measured on 48 simulated sequences, 4-fold CV; see README):
   * the shape moments join the tip angle in the shape stream (model.use_geometry): random-init
     backbone features carry no usable geometry (a ridge model on them is no better than the median);
   * angle and moments enter with their causal history (model.geometry_history: differences to the
@@ -28,39 +29,8 @@ from cforce import configs
 
 
 def get_config():
-  c = configs.base('lstm_mfn')
+  c = configs.small('lstm_mfn')
   c.data.raw_dir = 'data/raw/demo'
   c.data.dir = 'data/prepared/demo'
-  c.data.sim_preset = 'small'
   c.data.sim_num_sequences = 24
-  c.data.image_size = 32
-  c.data.flow_stack = 2
-  c.data.flow_scale = 0.25
-  c.data.paper_test_each = 2
-  c.data.val_fraction = 0.2
-  c.data.pad_multiple = 48          # the small preset's 20–40 frames: one padded length, one compile
-  c.model.backbone.depth = 18
-  c.model.backbone.width = 16
-  c.model.use_geometry = True
-  c.model.geometry_history = True
-  c.model.geometry_skip = True
-  c.model.shape_dense = 32
-  c.model.flow_dense = 16
-  c.model.shape_layers = (32, 16)
-  c.model.flow_layers = (16,)
-  c.model.mfn.d_attention = 16
-  c.model.mfn.d_mem = 8
-  c.model.mfn.hidden = 8
-  c.model.head = (32,)
-  c.model.dropout = 0.2
-  c.optim.schedule = 'warmup_cosine'
-  c.optim.learning_rate = 3e-3      # peak; Table III's constant 1e-4 needs far more steps than a demo has
-  c.optim.warmup_steps = 50
-  c.optim.clip_norm = 1.0
-  c.optim.weight_decay = 0.1
-  c.train.steps = 1000
-  c.train.batch_size = 8
-  c.train.eval_every = 10
-  c.train.early_stopping_patience = 0  # the best validation checkpoint is kept; 2–4 validation
-                                       # sequences are too few to stop on
   return c

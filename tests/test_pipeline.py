@@ -102,3 +102,17 @@ def test_features_replace_images():
   feats = {'shape': np.ones((int(ex[0]['length']), 7), np.float32)}
   item = pipeline.sequence_inputs(ex[0], ('shape',), features=feats)
   assert item['shape'].shape == (int(ex[0]['length']), 7) and 'flow' not in item
+
+
+def test_train_sequences_takes_nested_subsets_and_keeps_val_and_test():
+  ex = _examples(40)
+  full = pipeline.make_split(ex, _cfg(split='kfold', fold=1), seed=3)
+  subsets = [pipeline.make_split(ex, _cfg(split='kfold', fold=1, train_sequences=n), seed=3)
+             for n in (4, 8, 16, len(full.train))]
+  for s, n in zip(subsets, (4, 8, 16, len(full.train))):
+    assert len(s.train) == n and set(s.train) <= set(full.train)
+    assert s.val == full.val and s.test == full.test
+  assert set(subsets[0].train) < set(subsets[1].train) < set(subsets[2].train)
+  assert subsets[-1].train == full.train
+  with pytest.raises(ConfigError, match=f'train_sequences=99: only {len(full.train)} training'):
+    pipeline.make_split(ex, _cfg(split='kfold', fold=1, train_sequences=99), seed=3)

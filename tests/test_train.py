@@ -12,6 +12,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
@@ -120,6 +121,14 @@ def test_a_rerun_with_another_config_is_refused_and_changes_nothing(data_dir, tm
     training.train(experiment.resolve_config(c), run, allow_changes=True)
 
 
+def test_options_added_later_keep_old_runs_resumable():
+  old = ml_collections.ConfigDict({'data': {'dir': 'd'}, 'train': {'epochs': 1}})
+  new = ml_collections.ConfigDict({'data': {'dir': 'd', 'train_sequences': 0}, 'train': {'epochs': 1}})
+  assert training.config_differences(old, new) == {}
+  new.data.train_sequences = 8  # the option switched on is a change
+  assert training.config_differences(old, new) == {'data.train_sequences': (None, 8)}
+
+
 def test_out_of_range_fields_and_a_dataset_of_another_size_are_refused(data_dir):
   for field, value in (('train.keep_checkpoints', -5), ('loss.alpha', -1.0), ('loss.beta', 0.0),
                        ('loss.alpha', float('nan'))):
@@ -209,6 +218,23 @@ def test_paper_configs_read_like_table_iii():
   assert mfn.model.mfn.d_attention == 128 and mfn.model.mfn.d_mem == 32
 
 
+def test_small_configs_keep_each_rows_network_and_loss():
+  from cforce import configs
+  from cforce.models import estimator
+  sys.modules.pop('small', None)
+  small = __import__('small')
+  for name in estimator.NETWORKS:
+    c, paper = small.get_config(name), configs.base(name)
+    for field in ('modalities', 'temporal', 'fusion'):
+      assert c.model[field] == paper.model[field]
+    assert c.loss.to_dict() == paper.loss.to_dict()
+    sees_shape = 'shape' in c.model.modalities
+    assert c.model.use_geometry == c.model.geometry_history == c.model.geometry_skip == sees_shape
+    assert c.data.image_size == 32 and c.train.steps == 1000
+    model = estimator.build(experiment.resolve_config(c).model)  # every row builds at these sizes
+    assert model is not None
+
+
 def test_cross_validation_folds(data_dir, tmp_path):
   c = _config(data_dir, epochs=1)
   c.data.num_folds = 2
@@ -221,6 +247,13 @@ def test_cross_validation_folds(data_dir, tmp_path):
   tested = [json.loads((tmp_path / 'cv' / f'fold{k}' / 'eval' / 'metrics.json').read_text())['sequences']
             for k in range(2)]
   assert sorted(s for t in tested for s in t) == [f'seq{i:03d}' for i in range(12)]
+  # A rerun reads the finished folds (their logs need not be there) instead of training them again.
+  (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').rename(tmp_path / 'moved')
+  again = training.train_folds(c, tmp_path / 'cv')
+  assert again['folds'] == summary['folds'] and not (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').exists()
+  c.data.num_folds = 2
+  only = training.train_folds(c, tmp_path / 'cv', folds=[0])
+  assert only['folds'] == summary['folds'][:1]
 
 
 def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):

@@ -102,7 +102,12 @@ def validation_indices(train: Sequence[int], lengths: Sequence[int], fraction: f
 
 def make_split(examples: Sequence[Mapping], data_cfg, seed: int) -> Split:
   """The train / val / test split named by `data_cfg` (fields split, num_folds, fold, val_fraction,
-  paper_test_each)."""
+  paper_test_each, train_sequences).
+
+  With `train_sequences` n > 0 only n of the training sequences are trained on (a learning curve):
+  val and test stay as they are, and the n are a seeded draw that grows by adding sequences, so the
+  training set of a smaller n is part of every larger one. Raises ConfigError when fewer are left.
+  """
   lengths, names = _lengths(examples), _names(examples)
   if data_cfg.split == 'paper':
     test = paper_test_indices(lengths, names, int(data_cfg.get('paper_test_each', 4)))
@@ -116,6 +121,13 @@ def make_split(examples: Sequence[Mapping], data_cfg, seed: int) -> Split:
   rest = [i for i in range(len(examples)) if i not in set(test)]
   val = validation_indices(rest, lengths, float(data_cfg.val_fraction), seed)
   train = [i for i in rest if i not in set(val)]
+  n = int(data_cfg.get('train_sequences', 0))
+  if n > 0:
+    if n > len(train):
+      raise ConfigError(f'data.train_sequences={n}: only {len(train)} training sequences in this split '
+                        f'({len(examples)} sequences, {len(test)} test, {len(val)} validation)')
+    order = np.random.default_rng([seed, 7919]).permutation(len(train))
+    train = sorted(train[int(k)] for k in order[:n])
   return Split(tuple(train), tuple(val), tuple(sorted(test)))
 
 
