@@ -34,8 +34,17 @@ class CheckpointError(CforceError):
   """A checkpoint that is missing or belongs to another model."""
 
 
+def os_error_line(e: OSError) -> str:
+  """One line for a failed file operation: the path(s) and the system's reason."""
+  where = ": ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+  reason = e.strerror or e.__class__.__name__
+  return f"{where}: {reason}" if where else reason
+
+
 def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
-  """Wraps a CLI entry point: CforceError becomes one line on stderr and exit code 2."""
+  """Wraps a CLI entry point: CforceError becomes one line on stderr and exit code 2; a failed file
+  operation (a read-only or full disk, a file where a folder should be) one line and exit code 1; a
+  closed stdout (`... | head`) ends the command quietly."""
 
   @functools.wraps(fn)
   def wrapper(*args, **kwargs) -> int:
@@ -44,6 +53,15 @@ def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
     except CforceError as e:
       print(f"cforce: error: {e}", file=sys.stderr)
       return e.exit_code
+    except BrokenPipeError:
+      # The reader went away: nothing to report. Point stdout at devnull so the interpreter's
+      # final flush does not raise again.
+      import os  # pylint: disable=g-import-not-at-top
+      os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+      return 141
+    except OSError as e:
+      print(f"cforce: error: {os_error_line(e)}", file=sys.stderr)
+      return 1
     except KeyboardInterrupt:
       print("cforce: interrupted", file=sys.stderr)
       return 130

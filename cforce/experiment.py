@@ -24,6 +24,7 @@ import sys
 from typing import Any, Callable, Mapping, Sequence
 
 from absl import flags
+from ml_collections import config_flags
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -260,12 +261,32 @@ def enable_compilation_cache() -> None:
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
 
 
+def config_from_file(spec: str, overrides: Sequence[str] = ()) -> ml_collections.ConfigDict:
+  """The config of `spec` ('experiments/X.py' or 'experiments/X.py:ARG', as `--config` takes it) with
+  `--config.FIELD=VALUE` overrides applied; every failure is one ConfigError line."""
+  fv = flags.FlagValues()
+  argv = ['cforce', f'--config={spec}', *overrides]
+  holder = config_flags.DEFINE_config_file('config', None, 'experiment config file', flag_values=fv,
+                                           sys_argv=argv)
+  bad = [a for a in overrides if not a.startswith('--config.')]
+  if bad:
+    raise ConfigError(f'{bad[0]}: not a --config.FIELD=VALUE override')
+  return parse_config_flags(argv, fv, holder)
+
+
 def parse_config_flags(argv: Sequence[str], flag_values, config_holder) -> ml_collections.ConfigDict:
   """Parses absl flags with a `config_flags` config flag; every failure is one ConfigError line."""
+  for i, a in enumerate(argv):
+    spec = a.split('=', 1)[1] if a.startswith('--config=') else (
+        argv[i + 1] if a == '--config' and i + 1 < len(argv) else None)
+    if spec is not None and not os.path.isfile(spec.split(':', 1)[0]):
+      raise ConfigError(f'{spec.split(":", 1)[0]}: no such config file')
   try:
     flag_values(list(argv))
   except flags.Error as e:
     raise ConfigError(str(e).splitlines()[0]) from None
+  except SyntaxError as e:
+    raise ConfigError(f'{e.filename}:{e.lineno}: {e.msg} (a Python syntax error in the config file)') from None
   except (AttributeError, KeyError) as e:
     # ml_collections reports an unknown `--config.a.b` field as AttributeError/KeyError with a
     # multi-line "did you mean" message; name the flag instead.

@@ -94,3 +94,23 @@ def error_boxplot(path: str | os.PathLike, abs_errors: Mapping[str, np.ndarray])
   ax.grid(axis='y', alpha=0.3)
   fig.tight_layout()
   return _save(fig, path)
+
+
+def learning_curve(path: str | os.PathLike, sizes: Sequence[int],
+                   series: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> pathlib.Path:
+  """Test MAE (N) against the number of training sequences: {name: (mean per size, std per size)},
+  drawn as lines with ±1 std bands on a log-2 x axis."""
+  fig, ax = plt.subplots(figsize=(6, 4))
+  x = np.asarray(sizes, np.float64)
+  for (name, (mean, std)), color in zip(series.items(), ('tab:red', 'tab:blue', 'tab:gray', 'tab:green')):
+    m, s = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+    ax.plot(x, m, marker='o', color=color, label=name)
+    ax.fill_between(x, m - s, m + s, color=color, alpha=0.15)
+  ax.set_xscale('log', base=2)
+  ax.set_xticks(x, [str(int(v)) for v in x])
+  ax.set_xlabel('training sequences')
+  ax.set_ylabel('test MAE (N)')
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  return _save(fig, path)

@@ -257,6 +257,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   RESUMABLE fields with `allow_changes` (see `check_rerun`).
   """
   workdir = pathlib.Path(workdir)
+  if workdir.exists() and not workdir.is_dir():
+    raise ConfigError(f'{workdir}: is a file, not a run directory')
   workdir.mkdir(parents=True, exist_ok=True)
   with lock.exclusive(workdir / lock.LOCK_NAME, 'run directory'):
     return _train(config, workdir, data, allow_changes)

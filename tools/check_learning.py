@@ -20,7 +20,6 @@ import sys
 import numpy as np
 
 from cforce import experiment
-from cforce import train
 from cforce import training
 from cforce.errors import ConfigError, cli_main
 
@@ -44,8 +43,10 @@ def main(argv: list[str] | None = None) -> int:
   num = int(_pop(argv, '--num-sequences', '0'))
   folds = int(_pop(argv, '--folds', '4'))
   workdir = pathlib.Path(_pop(argv, '--workdir', f'runs/check-seed{seed}'))
-  fv, holder = train._define_flags(argv)  # pylint: disable=protected-access
-  config = experiment.parse_config_flags(argv, fv, holder)
+  spec = _pop(argv, '--config', '')
+  if not spec:
+    raise ConfigError('--config: required (an experiments/*.py file)')
+  config = experiment.config_from_file(spec, argv[1:])
   d = config.data
   d.sim_seed = seed
   if num:

@@ -26,9 +26,15 @@ def shape_moments(shape: np.ndarray) -> np.ndarray:
     zero area, centroid and moments.
   """
   shape = np.asarray(shape)
-  t, s = shape.shape[0], shape.shape[1]
-  mask = (shape.max(axis=-1) > 0).astype(np.float64).reshape(t, s, s)
-  yy, xx = np.mgrid[0:s, 0:s].astype(np.float64) / s
+  return mask_moments(shape.max(axis=-1) > 0)
+
+
+def mask_moments(mask: np.ndarray) -> np.ndarray:
+  """`shape_moments` of (T, H, W) boolean masks: lengths in units of the width W (x right, y down),
+  area as a fraction of H·W."""
+  mask = np.asarray(mask).astype(np.float64)
+  t, h, w = mask.shape
+  yy, xx = np.mgrid[0:h, 0:w].astype(np.float64) / w
   m00 = mask.sum((1, 2))
   safe = np.maximum(m00, 1.0)
   cx = (mask * xx).sum((1, 2)) / safe
@@ -38,4 +44,4 @@ def shape_moments(shape: np.ndarray) -> np.ndarray:
   mu20 = (mask * dx * dx).sum((1, 2)) / safe
   mu11 = (mask * dx * dy).sum((1, 2)) / safe
   mu02 = (mask * dy * dy).sum((1, 2)) / safe
-  return np.stack([m00 / (s * s), cx, cy, mu20, mu11, mu02], axis=1).astype(np.float32)
+  return np.stack([m00 / (h * w), cx, cy, mu20, mu11, mu02], axis=1).astype(np.float32)
