@@ -16,6 +16,7 @@ and the predict function — what `cforce.train`, `cforce.evaluate`, `cforce.swe
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import os
@@ -259,6 +260,22 @@ def enable_compilation_cache() -> None:
   path = os.environ.get('CFORCE_JAX_CACHE') or os.path.join(os.path.expanduser('~'), '.cache', 'cforce', 'jax')
   jax.config.update('jax_compilation_cache_dir', path)
   jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
+
+
+def parse_tool_args(parser: argparse.ArgumentParser, argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+  """A tool's own flags, and the `--config.FIELD=VALUE` overrides beside them for `config_from_file`.
+
+  A bad or unknown flag is one ConfigError line instead of argparse's usage text and exit.
+  """
+  def error(message: str):
+    raise ConfigError(f'{parser.prog}: {message}')
+
+  parser.error = error
+  args, rest = parser.parse_known_args(list(argv))
+  bad = [a for a in rest if not a.startswith('--config.')]
+  if bad:
+    raise ConfigError(f'{bad[0]}: unknown flag (see --help)')
+  return args, rest
 
 
 def config_from_file(spec: str, overrides: Sequence[str] = ()) -> ml_collections.ConfigDict:

@@ -12,6 +12,7 @@ the same frames, and the ratios. Exits 1 when the network does not beat the medi
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
@@ -24,29 +25,19 @@ from cforce import training
 from cforce.errors import ConfigError, cli_main
 
 
-def _pop(argv: list[str], flag: str, default: str) -> str:
-  for i, a in enumerate(argv):
-    if a == flag and i + 1 < len(argv):
-      value = argv[i + 1]
-      del argv[i:i + 2]
-      return value
-    if a.startswith(flag + '='):
-      del argv[i]
-      return a.split('=', 1)[1]
-  return default
-
-
 @cli_main
 def main(argv: list[str] | None = None) -> int:
   argv = list(sys.argv if argv is None else argv)
-  seed = int(_pop(argv, '--seed', '21'))
-  num = int(_pop(argv, '--num-sequences', '0'))
-  folds = int(_pop(argv, '--folds', '4'))
-  workdir = pathlib.Path(_pop(argv, '--workdir', f'runs/check-seed{seed}'))
-  spec = _pop(argv, '--config', '')
-  if not spec:
-    raise ConfigError('--config: required (an experiments/*.py file)')
-  config = experiment.config_from_file(spec, argv[1:])
+  p = argparse.ArgumentParser(prog='check_learning', allow_abbrev=False, description=__doc__.split('\n\n')[0])
+  p.add_argument('--config', required=True, help='an experiments/*.py file (FILE or FILE:ARG)')
+  p.add_argument('--seed', type=int, default=21, help='simulator seed (one the config was not tuned on)')
+  p.add_argument('--num-sequences', type=int, default=0, help="0 = the preset's")
+  p.add_argument('--folds', type=int, default=4)
+  p.add_argument('--workdir', default='')
+  args, overrides = experiment.parse_tool_args(p, argv[1:])
+  seed, num, folds = args.seed, args.num_sequences, args.folds
+  workdir = pathlib.Path(args.workdir or f'runs/check-seed{seed}')
+  config = experiment.config_from_file(args.config, overrides)
   d = config.data
   d.sim_seed = seed
   if num:

@@ -13,8 +13,9 @@ overrides), the image size, flow stack and preprocessing; `--seed`/`--num-sequen
 dataset of its own (prepared like the config's), so the sequences a network is later evaluated on
 are never seen here. Targets per frame, from each recording's truth.npz (z-scored):
 
-  shape  the catheter's geometry in the frame: tip angle (rad), tip position (x, y in frame widths),
-         and the area, centroid and second moments of the true catheter mask (`moments.mask_moments`)
+  shape  the catheter's geometry in the frame: the tip's axis (sin, cos of twice its angle), the tip
+         position (x, y in frame widths), and the area, centroid and second moments of the true
+         catheter mask (`moments.mask_moments`)
   flow   the motion behind each of the L stacked flow fields: the change of those quantities from
          frame t−k−1 to t−k, k = 0..L−1
 
@@ -26,6 +27,7 @@ tools/convert_resnet.py), so `model.backbone.weights` / `weights_flow` load it l
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import sys
@@ -48,18 +50,23 @@ from cforce.models import resnet
 from cforce.preprocess import moments
 
 RECALIBRATION_BATCHES = 100  # 0.9^100: the running statistics forget the training-time ones
-SHAPE_TARGETS = ('tip_angle', 'tip_x', 'tip_y', *(f'mask_{n}' for n in moments.NAMES))
+SHAPE_TARGETS = ('tip_axis_sin2', 'tip_axis_cos2', 'tip_x', 'tip_y', *(f'mask_{n}' for n in moments.NAMES))
 
 
 def truth_targets(truth: dict[str, np.ndarray], frame_width: int) -> np.ndarray:
-  """(T, 9) float64 per-frame geometry of one recording's ground truth (names in SHAPE_TARGETS)."""
+  """(T, 10) float64 per-frame geometry of one recording's ground truth (names in SHAPE_TARGETS).
+
+  The tip's orientation is its axis in the image (sin and cos of twice the angle: an axis has no
+  direction), not the angle to the tissue, which a shape image without the tissue does not show.
+  """
+  axis = np.deg2rad(np.asarray(truth['tip_axis_deg'], np.float64))
   tip = np.asarray(truth['tip_xy_px'], np.float64) / frame_width
-  return np.concatenate([np.deg2rad(np.asarray(truth['tip_angle_deg'], np.float64))[:, None], tip,
+  return np.concatenate([np.sin(2 * axis)[:, None], np.cos(2 * axis)[:, None], tip,
                          moments.mask_moments(truth['mask']).astype(np.float64)], axis=1)
 
 
 def motion_targets(geometry: np.ndarray, flow_stack: int) -> np.ndarray:
-  """(T, 9·L) changes of (T, 9) geometry behind each stacked flow field: column block k is
+  """(T, 10·L) changes of (T, 10) geometry behind each stacked flow field: column block k is
   geometry[t−k] − geometry[t−k−1] (zero before the first frame), matching `pipeline.stack_flow`."""
   step = np.diff(geometry, axis=0, prepend=geometry[:1])
   blocks = []
@@ -89,7 +96,7 @@ def _frames(examples, raw_dir: pathlib.Path, modality: str, flow_stack: int):
     if not path.is_file():
       raise ConfigError(f'{path}: missing (pretraining needs simulated recordings with ground truth)')
     with np.load(path, allow_pickle=False) as f:
-      truth = {k: f[k] for k in ('mask', 'tip_angle_deg', 'tip_xy_px')}
+      truth = {k: f[k] for k in ('mask', 'tip_axis_deg', 'tip_xy_px')}
     geometry = truth_targets(truth, int(truth['mask'].shape[2]))
     if len(geometry) != int(e['length']):
       raise ConfigError(f'{raw_dir / str(e["name"])}: {len(geometry)} truth frames, {int(e["length"])} prepared')
@@ -113,7 +120,8 @@ def r2(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
 def pretrain(config, modality: str, out: pathlib.Path, *, steps: int, batch: int, seed: int = 0,
              log=print) -> dict:
   """Fits the config's `modality` backbone to the ground truth of its dataset; writes OUT. Returns
-  {'r2': {target: R² on held-out sequences}, 'steps', 'seconds'}."""
+  what OUT/pretrain.json holds: 'r2_held_out' {target: R² on the held-out sequences}, the mean MSE
+  (z-scored targets) of the first and last tenth of the steps, 'steps', 'seconds', frame counts."""
   config = experiment.resolve_config(config)
   data_dir = experiment.ensure_dataset(config.data)
   examples = dataset.read_all(data_dir)
@@ -156,9 +164,11 @@ def pretrain(config, modality: str, out: pathlib.Path, *, steps: int, batch: int
   rng = np.random.default_rng(seed)
   train_idx = np.flatnonzero(~held)
   t0 = time.time()
+  losses = []
   for s in range(steps):
     b = rng.choice(train_idx, batch, replace=len(train_idx) < batch)
     params, batch_stats, opt_state, loss = step(params, batch_stats, opt_state, x[b], z[b])
+    losses.append(float(loss))
     if (s + 1) % max(1, steps // 10) == 0:
       log(f'cforce: pretrain {modality} step {s + 1}/{steps} loss {float(loss):.4f} ({time.time() - t0:.0f} s)')
   # The running BatchNorm statistics trail the weights of the last steps; re-estimate them with the
@@ -172,40 +182,30 @@ def pretrain(config, modality: str, out: pathlib.Path, *, steps: int, batch: int
   convert.save_converted(jax.tree_util.tree_map(np.asarray, variables), out, depth=depth, variant=variant,
                          source=f'cforce sim-truth pretraining ({modality}, {len(examples)} sequences of '
                                 f'{config.data.raw_dir})', overwrite=True)
+  tenth = max(1, steps // 10)
   result = {'modality': modality, 'targets': names, 'r2_held_out': scores, 'steps': steps, 'batch': batch,
+            'loss_first': float(np.mean(losses[:tenth])), 'loss_last': float(np.mean(losses[-tenth:])),
             'seconds': time.time() - t0, 'frames': int(len(x)), 'held_out_frames': int(held.sum()),
             'dataset': str(data_dir)}
   (out / 'pretrain.json').write_text(json.dumps(result, indent=2) + '\n')
   return result
 
 
-def _pop(argv: list[str], flag: str, default: str) -> str:
-  for i, a in enumerate(argv):
-    if a == flag and i + 1 < len(argv):
-      value = argv[i + 1]
-      del argv[i:i + 2]
-      return value
-    if a.startswith(flag + '='):
-      del argv[i]
-      return a.split('=', 1)[1]
-  return default
-
-
 @cli_main
 def main(argv: list[str] | None = None) -> int:
   argv = list(sys.argv if argv is None else argv)
-  spec = _pop(argv, '--config', '')
-  modality = _pop(argv, '--modality', 'shape')
-  out = _pop(argv, '--out', '')
-  seed = int(_pop(argv, '--seed', '101'))
-  num = int(_pop(argv, '--num-sequences', '64'))
-  steps = int(_pop(argv, '--steps', '1500'))
-  batch = int(_pop(argv, '--batch', '64'))
-  if not spec or not out:
-    raise ConfigError('--config and --out: required')
-  if modality not in estimator.MODALITIES:
-    raise ConfigError(f'--modality: one of {", ".join(estimator.MODALITIES)}, got {modality!r}')
-  config = experiment.config_from_file(spec, argv[1:])
+  p = argparse.ArgumentParser(prog='pretrain_backbone', allow_abbrev=False, description=__doc__.split('\n\n')[0])
+  p.add_argument('--config', required=True, help='an experiments/*.py file: backbone, image size, flow stack')
+  p.add_argument('--modality', choices=estimator.MODALITIES, default='shape')
+  p.add_argument('--out', required=True, help='output folder (replaced if it exists)')
+  p.add_argument('--seed', type=int, default=101, help='simulator seed of the pretraining dataset')
+  p.add_argument('--num-sequences', type=int, default=64)
+  p.add_argument('--steps', type=int, default=1500)
+  p.add_argument('--batch', type=int, default=64)
+  args, overrides = experiment.parse_tool_args(p, argv[1:])
+  modality, out, seed, num, steps, batch = (args.modality, args.out, args.seed, args.num_sequences,
+                                            args.steps, args.batch)
+  config = experiment.config_from_file(args.config, overrides)
   d = config.data
   d.sim_seed, d.sim_num_sequences = seed, num
   tag = f'{d.sim_preset}-seed{seed}-n{num}'

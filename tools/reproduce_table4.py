@@ -29,6 +29,7 @@ Steps (each resumable: a rerun reads the folds already finished and trains the r
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
@@ -53,25 +54,6 @@ from cforce.models import estimator
 
 PAPER_MFN_PCT_RANGE = 2.84  # Table IV: lstm_mfn's MAE as % of the force range
 PAPER_MAE = {'lstm_mfn': 0.0125, 'lstm_concat': 0.0251, 'lstm_shape': 0.0280, 'lstm_flow': 0.0424}
-
-
-def _pop(argv: list[str], flag: str, default: str | None) -> str | None:
-  for i, a in enumerate(argv):
-    if a == flag and i + 1 < len(argv):
-      value = argv[i + 1]
-      del argv[i:i + 2]
-      return value
-    if a.startswith(flag + '='):
-      del argv[i]
-      return a.split('=', 1)[1]
-  return default
-
-
-def _pop_bool(argv: list[str], flag: str) -> bool:
-  if flag in argv:
-    argv.remove(flag)
-    return True
-  return False
 
 
 def _ints(text: str, flag: str) -> list[int]:
@@ -409,28 +391,28 @@ def main(argv: list[str] | None = None) -> int:
   command = 'python tools/reproduce_table4.py ' + ' '.join(shlex.quote(a) for a in argv[1:])
   t_start = time.time()
 
-  class Args:
-    pass
-
-  args = Args()
-  args.out = pathlib.Path(_pop(argv, '--out', 'docs'))
-  args.seed = int(_pop(argv, '--seed', '31'))
-  args.num_sequences = int(_pop(argv, '--num-sequences', '32'))
-  args.folds = int(_pop(argv, '--folds', '4'))
-  args.config = _pop(argv, '--config', 'experiments/small.py')
-  args.networks = [n for n in _pop(argv, '--networks', ','.join(estimator.NETWORKS)).split(',') if n]
-  args.curve = _ints(_pop(argv, '--curve', '8,16,32,64,0'), '--curve')
-  args.curve_sequences = int(_pop(argv, '--curve-sequences', '128'))
-  args.curve_folds = int(_pop(argv, '--curve-folds', '2'))
-  args.paper = _pop_bool(argv, '--paper')
-  pretrained = _pop(argv, '--pretrained', '')
-  args.pretrained = pretrained.split(',') if pretrained else None
+  p = argparse.ArgumentParser(prog='reproduce_table4', allow_abbrev=False, description=__doc__.split('\n\n')[0])
+  p.add_argument('--out', type=pathlib.Path, default=pathlib.Path('docs'))
+  p.add_argument('--seed', type=int, default=31, help='simulator seed; pick one the configs were not tuned on')
+  p.add_argument('--num-sequences', type=int, default=32)
+  p.add_argument('--folds', type=int, default=4)
+  p.add_argument('--config', default='experiments/small.py', help='FILE whose get_config(network) gives each row')
+  p.add_argument('--networks', default=','.join(estimator.NETWORKS))
+  p.add_argument('--curve', default='8,16,32,64,0', help="training-set sizes of the learning curve, 0 = all; '' = none")
+  p.add_argument('--curve-sequences', type=int, default=128)
+  p.add_argument('--curve-folds', type=int, default=2)
+  p.add_argument('--paper', action='store_true', help='lstm_mfn on the paper preset as well')
+  p.add_argument('--pretrained', default='', help='SHAPE,FLOW weight folders of tools/pretrain_backbone.py')
+  p.add_argument('--tuned-seeds', default='0,7,21,22', help='the seeds the configs were developed on')
+  p.add_argument('--workdir', type=pathlib.Path, default=pathlib.Path('runs/table4'))
+  p.add_argument('--data-root', type=pathlib.Path, default=pathlib.Path('data'))
+  args, overrides = experiment.parse_tool_args(p, argv[1:])
+  args.networks = [n for n in args.networks.split(',') if n]
+  args.curve = _ints(args.curve, '--curve')
+  args.tuned_seeds = _ints(args.tuned_seeds, '--tuned-seeds')
+  args.pretrained = args.pretrained.split(',') if args.pretrained else None
   if args.pretrained and len(args.pretrained) != 2:
     raise ConfigError('--pretrained: SHAPE_WEIGHTS,FLOW_WEIGHTS (two folders of tools/pretrain_backbone.py)')
-  args.tuned_seeds = _ints(_pop(argv, '--tuned-seeds', '0,7,21,22'), '--tuned-seeds')
-  args.workdir = pathlib.Path(_pop(argv, '--workdir', 'runs/table4'))
-  args.data_root = pathlib.Path(_pop(argv, '--data-root', 'data'))
-  overrides = argv[1:]
   unknown = [n for n in args.networks if n not in estimator.NETWORKS]
   if unknown:
     raise ConfigError(f'--networks: unknown network {unknown[0]!r}; expected some of {", ".join(estimator.NETWORKS)}')
