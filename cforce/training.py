@@ -289,7 +289,10 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
   patience = config.train.early_stopping_patience
   every = max(1, int(config.train.get('eval_every', 1)))
-  writer = SummaryWriter(str(workdir / 'tensorboard'))
+  # On resume, TensorBoard hides what the previous process logged after the checkpoint it resumes
+  # from (those steps are trained again), as the metrics log is truncated to it.
+  resumed = int(state['step'])
+  writer = SummaryWriter(str(workdir / 'tensorboard'), purge_step=resumed + 1 if resumed else None)
   bar = tqdm(total=steps_per_epoch * epochs, initial=int(state['step']), unit='step',
              desc=config.model.name, file=sys.stderr, dynamic_ncols=True)
   total_count = None
