@@ -170,9 +170,9 @@ def paper_orderings(networks: Sequence[str]) -> list[tuple[str, str]]:
   return pairs
 
 
-def ordering_table(comparisons: Sequence[tuple[str, str, Mapping]]) -> str:
-  """Markdown table of `paired_comparison` results: (a, b, result) rows."""
-  lines = ['| Paper: error of | < error of | a − b, mean ± std over folds (N) | folds a < b | '
+def ordering_table(comparisons: Sequence[tuple[str, str, Mapping]], claim: str = 'Paper: error of') -> str:
+  """Markdown table of `paired_comparison` results: (a, b, result) rows; `claim` heads the a column."""
+  lines = [f'| {claim} | < error of | a − b, mean ± std over folds (N) | folds a < b | '
            'p (folds, paired t) | sequences a < b | p (sequences, Wilcoxon) | on the simulator |',
            '|' + '---|' * 8]
   for a, b, r in comparisons:

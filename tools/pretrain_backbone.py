@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shlex
 import sys
 import time
 
@@ -214,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
   d.features_dir = ''
   res = pretrain(config, modality, pathlib.Path(out), steps=steps, batch=batch,
                  log=lambda m: print(m, file=sys.stderr, flush=True))
+  res['command'] = 'python tools/pretrain_backbone.py ' + ' '.join(shlex.quote(a) for a in argv[1:])
+  (pathlib.Path(out) / 'pretrain.json').write_text(json.dumps(res, indent=2) + '\n')
   shown = ', '.join(f'{k} {v:.2f}' for k, v in res['r2_held_out'].items())
   print(f'{out}: {modality} backbone, {res["steps"]} steps in {res["seconds"]:.0f} s; held-out R²: {shown}')
   return 0

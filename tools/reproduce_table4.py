@@ -43,6 +43,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from cforce import checkpoint as ckpt_lib
 from cforce import evaluation
 from cforce import experiment
 from cforce import plots
@@ -120,7 +121,8 @@ def _backbones(args, overrides, log) -> list[dict]:
       m.backbone.weights, m.backbone.weights_flow = shape_w, flow_w
     label = f'{net}-{"geometry" if geometry else "paper_inputs"}-{"pretrained" if pretrained else "random"}'
     s = training.train_folds(c, args.workdir / 'backbones' / label, progress=f'backbones {label}')
-    rows.append({'network': net, 'geometry': geometry, 'pretrained': pretrained,
+    rows.append({'network': net, 'geometry': geometry, 'pretrained': pretrained, 'label': label,
+                 'dir': str(args.workdir / 'backbones' / label),
                  **{k: s[k] for k in ('mae', 'median_mae', 'ridge_mae')},
                  'folds': [r['mae'] for r in s['folds']]})
     log(f'backbones {label}: test MAE {s["mae"]["mean"]:.4f} ± {s["mae"]["std"]:.4f} N')
@@ -136,13 +138,20 @@ def _paper(args, overrides, log) -> dict:
               f'-f{d.flow_scale:g}')
   d.features_dir = ''
   d.split, d.paper_test_each, d.pad_multiple = 'paper', 4, 32
+  run = args.workdir / 'paper-lstm_mfn'
+  record = run / 'paper.json'
+  if record.is_file() and (run / 'config.json').is_file() and not training.config_differences(
+      ckpt_lib.load_config(run), experiment.resolve_config(c)):
+    return json.loads(record.read_text())  # finished by an earlier invocation: its own wall time
   log('paper preset: lstm_mfn on the paper split')
   t0 = time.time()
-  res = training.train_and_evaluate(c, args.workdir / 'paper-lstm_mfn')
+  res = training.train_and_evaluate(c, run)
   t = res['test']
-  return {'mae': t['mae'], 'rmse': t['rmse'], 'mae_pct_range': t['mae_pct_range'],
-          'x': t['x'], 'z': t['z'], 'baselines': t['baselines'], 'wall_s': time.time() - t0,
-          'sequences': len(t['sequences']), 'frames': t['num_frames']}
+  out = {'mae': t['mae'], 'rmse': t['rmse'], 'mae_pct_range': t['mae_pct_range'],
+         'x': t['x'], 'z': t['z'], 'baselines': t['baselines'], 'wall_s': time.time() - t0,
+         'sequences': len(t['sequences']), 'frames': t['num_frames']}
+  atomic_write_text(record, to_json(out, indent=2) + '\n')
+  return out
 
 
 def write_page(args, command: str, configs: dict, results: dict, curve: dict | None, paper: dict | None,
@@ -203,8 +212,7 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
       f'{d.val_fraction:.0%} of each fold\'s remaining sequences choose the best checkpoint. '
       'Mean ± std over the folds (sample std).',
       f'- **Networks**: `{args.config}:<network>` — each Table-III row (modalities, temporal block, fusion, '
-      f'loss) with {_backbone_text(c0)} per stream, dense {m.shape_dense}, LSTM/GRU layers '
-      f'{tuple(m.shape_layers)} (flow {tuple(m.flow_layers)} when fused), head {tuple(m.head)}, '
+      f'loss) with {_backbone_text(c0)} per stream, {_sizes_text(configs)}, head {tuple(m.head)}, '
       f'{_length_text(c0)}. '
       + ('Networks that see the shape take the tip angle and the shape moments with their causal history '
          'and a linear path to the output (`cforce.configs.small` says why); flow-only networks see the '
@@ -255,7 +263,8 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
         f'{args.curve_sequences} sequences of the same seed, {args.folds}-fold split, the first '
         f'{args.curve_folds} folds (the same test sequences at every size); the training sequences of a '
         'smaller size are part of every larger one (`data.train_sequences`); the baselines are fitted '
-        'on the same sequences as the network.',
+        'on the same sequences as the network. Wall times are training and evaluation of those folds '
+        '(the first row\'s include simulating, preparing and caching the features of the dataset).',
         '',
         '| training sequences | network MAE (N) | ridge MAE (N) | median MAE (N) | network / ridge | wall (s) |',
         '|---|---|---|---|---|---|',
@@ -272,8 +281,9 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
         '',
         f'The same folds with the frozen backbones of `tools/pretrain_backbone.py` ({args.pretrained[0]}, '
         f'{args.pretrained[1]}): a ResNet of the same size fitted to the ground truth of a separately simulated '
-        'dataset (tip angle, tip position and the true mask\'s moments for the shape stream, their change '
-        'between frames for the flow stream), then frozen like ImageNet/UCF101 weights would be. '
+        'dataset (the tip\'s axis in the image, the tip position and the true mask\'s moments for the shape '
+        'stream, their change between frames for the flow stream), then frozen like ImageNet/UCF101 weights '
+        'would be. '
         '"paper inputs" is the tip angle alone beside the shape features (Table III); "geometry" adds the '
         'shape moments with their history and the linear path, as in the table above.',
         '',
@@ -285,6 +295,22 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
           for r in backbones],
         '',
     ]
+    by_label = {r['label']: r for r in backbones}
+    folds_of = lambda d: [m['mae'] for m in report.fold_metrics(d, folds)]
+    seqs_of = lambda d: report.sequence_mae(report.pooled_predictions(d, folds))
+    pairs = [(a, b) for a, b in (('lstm_flow-paper_inputs-pretrained', 'lstm_flow-paper_inputs-random'),
+                                 ('lstm_shape-paper_inputs-pretrained', 'lstm_shape-paper_inputs-random'),
+                                 ('lstm_mfn-geometry-pretrained', 'lstm_mfn-geometry-random'))
+             if a in by_label and b in by_label]
+    extra = []
+    if 'lstm_mfn-geometry-pretrained' in by_label and 'lstm_shape' in results:
+      extra.append(('lstm_mfn-geometry-pretrained', 'lstm_shape (table above)', by_label['lstm_mfn-geometry-pretrained']['dir'],
+                    str(args.workdir / 'lstm_shape')))
+    checks = [(a, b, by_label[a]['dir'], by_label[b]['dir']) for a, b in pairs] + extra
+    if checks:
+      lines += ['The same paired tests as for the ordering, between backbone choices:', '',
+                report.ordering_table([(a, b, report.paired_comparison(folds_of(da), folds_of(db), seqs_of(da), seqs_of(db)))
+                                       for a, b, da, db in checks], claim='Is the error of')]
     pretrain_info = [pathlib.Path(w) / 'pretrain.json' for w in args.pretrained]
     for path in pretrain_info:
       if path.is_file():
@@ -303,8 +329,12 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
         f'{paper["mae"]:.4f} N, RMSE {paper["rmse"]:.4f} N, **{paper["mae_pct_range"]:.2f} % of the force '
         f'range** (paper: {PAPER_MFN_PCT_RANGE} %); median baseline {paper["baselines"]["median"]["mae"]:.4f} N '
         f'({paper["baselines"]["median"]["mae_pct_range"]:.2f} %), ridge '
-        f'{paper["baselines"]["ridge"]["mae"]:.4f} N ({paper["baselines"]["ridge"]["mae_pct_range"]:.2f} %). '
-        f'{paper["wall_s"]:.0f} s.',
+        f'{paper["baselines"]["ridge"]["mae"]:.4f} N ({paper["baselines"]["ridge"]["mae_pct_range"]:.2f} %): '
+        f'the network is {paper["mae"] / paper["baselines"]["median"]["mae"]:.2f}× the median and '
+        f'{paper["mae"] / paper["baselines"]["ridge"]["mae"]:.2f}× ridge, trained on '
+        f'{28 - paper["sequences"]} sequences (less their validation ones). '
+        f'{paper["wall_s"]:.0f} s (training and evaluation, and simulating and preparing the preset when '
+        'it was not there yet).',
         '',
     ]
   walls = {n: sum(r.get('wall_s', float('nan')) for r in results[n]['cv']['folds']) for n in nets}
@@ -322,6 +352,7 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
       '',
       '## Reproduce',
       '',
+      *_pretrain_commands(args),
       f'    {command}',
       '',
       f'Runs land in `{args.workdir}/<network>/fold<k>/` (each an ordinary cforce run directory: '
@@ -338,11 +369,36 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
   return page
 
 
+def _pretrain_commands(args) -> list[str]:
+  """The commands that made the --pretrained folders (from their pretrain.json), to run first."""
+  out = []
+  for w in args.pretrained or ():
+    path = pathlib.Path(w) / 'pretrain.json'
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    out.append('    ' + info.get('command', f'python tools/pretrain_backbone.py --config {args.config} '
+                                            f'--modality {info.get("modality", "?")} --out {w}'))
+  return out
+
+
 def _backbone_text(config) -> str:
   bb = config.model.backbone
   kind = 'a frozen' if bb.frozen else 'an end-to-end trained'
   init = f'weights {bb.weights}' if bb.weights else 'random init, no weights downloaded'
   return f'{kind} ResNet{bb.depth} of width {bb.width} ({init})'
+
+
+def _sizes_text(configs: dict) -> str:
+  """The streams' dense width and LSTM/GRU layers, alone and fused, as the configs have them."""
+  parts = []
+  for label, pick in (('a stream alone', lambda m: len(m.modalities) == 1),
+                      ('fused', lambda m: len(m.modalities) == 2)):
+    m = next((c.model for c in configs.values() if pick(c.model) and c.model.temporal != 'transformer'), None)
+    if m is None:
+      continue
+    streams = ', '.join(f'{mod} dense {m[f"{mod}_dense"]} - layers {tuple(m[f"{mod}_layers"])}'
+                        for mod in m.modalities)
+    parts.append(f'{label}: {streams}')
+  return '; '.join(parts) or 'sizes as configured'
 
 
 def _length_text(config) -> str:
@@ -370,7 +426,7 @@ def _ordering_reading(comparisons, mean_mae, base_mae) -> list[str]:
   why = []
   if flow and flow_ratio >= 0.9:
     ratios = ', '.join(f'{n} {mean_mae[n] / base_mae["median"]:.2f}×' for n in flow)
-    why.append(f'Why: the flow-only networks do no better than the median baseline ({ratios} its MAE). '
+    why.append(f'Why: the flow-only networks are at or near the median baseline ({ratios} its MAE). '
                'Their input is the pooled feature vector of a random-init ResNet over the TV-L1 flow, '
                'which says how the catheter moves between frames but not how far it is deflected, and the '
                'force follows the deflection: the ridge baseline, which sees only geometry, reaches '
