@@ -180,6 +180,12 @@ class Checkpoints:
       if not isinstance(saved, dict) or 'params' not in saved:
         raise _Damaged(where, ValueError('holds no params'))
       check_same_tree(saved['params'], template['params'], where)
+    if template is None:
+      # As saved, onto this process's first device: a checkpoint written on a mesh of many devices
+      # reads back on a machine with one.
+      device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+      template = jax.tree_util.tree_map(
+          lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device) if hasattr(m, 'shape') else m, saved)
     try:
       return mgr.restore(step, args=ocp.args.StandardRestore(template))
     except Exception as e:  # pylint: disable=broad-except

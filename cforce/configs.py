@@ -27,7 +27,9 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   train.epochs or train.steps, train.batch_size [sequences], train.eval_every [epochs],
   train.early_stopping_patience [epochs, 0 = off], train.keep_checkpoints, train.log_train_mae,
   train.window [frames; random training windows, 0 = whole sequences],
-  train.evaluate (run the test-split evaluation when training ends)
+  train.evaluate (run the test-split evaluation when training ends),
+  train.devices            data-parallel over this many devices (0 = every device JAX sees; the batch
+                           is split along its sequences, cforce.parallel)
   sweep.alpha, sweep.beta  the grid of `python -m cforce.sweep`
 """
 
@@ -110,6 +112,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.train.early_stopping_patience = 15
   c.train.keep_checkpoints = 3
   c.train.evaluate = True
+  c.train.devices = 0
 
   c.sweep = ml_collections.ConfigDict()
   c.sweep.alpha = (0.0, 1.0, 10.0, 100.0)

@@ -173,10 +173,12 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
 
 
-def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None):
+def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None,
+               rows: tuple[int, int] | None = None):
   """Padded batches of `indices`: shuffled (and length-bucketed) for a training epoch when `epoch`
   is given, in order otherwise. In a training epoch with train.window = W > 0 every sequence is cut
-  to a random window of W consecutive frames (`pipeline.random_windows`)."""
+  to a random window of W consecutive frames (`pipeline.random_windows`). `rows`: build only those
+  rows of each batch (`pipeline.iterate_batches`; one process's share in a multi-process run)."""
   prepare = data.prepare
   if epoch is None:
     order = [list(indices[s:s + config.train.batch_size])
@@ -188,7 +190,7 @@ def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None 
     if window > 0:
       prepare = pipeline.random_windows(window, seed=config.seed, epoch=epoch, prepare=data.prepare)
   return order, pipeline.iterate_batches(data.items, order, config.train.batch_size,
-                                         config.data.pad_multiple, prepare)
+                                         config.data.pad_multiple, prepare, rows=rows)
 
 
 def build_model(config):

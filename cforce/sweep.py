@@ -1,5 +1,5 @@
 """α/β sweep of the loss: `python -m cforce.sweep --config experiments/X.py --workdir DIR
-[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--sequential | --speedup]`.
+[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--vmapped | --sequential | --speedup]`.
 
 Every (α, β) grid point (flags, else config.sweep.alpha × config.sweep.beta) is trained with the run's
 config otherwise unchanged. The points share data and architecture, so they train together as ONE
@@ -9,8 +9,11 @@ the plain (un-vmapped) train step instead; `--speedup` does both, checks that th
 measured speed-up, overall and per epoch after compilation (the sequential baseline may find its step
 already compiled in the persistent cache, the K-wide vmapped step rarely).
 
-The vmapped step pays off where one small model leaves the device idle (an accelerator). On a small CPU
-the step is compute-bound: K stacked models cost about K single steps, so expect little or no gain there.
+The vmapped step pays off where one small model leaves the device idle (an accelerator). On a CPU the
+step is compute-bound: K stacked models cost about K single steps, and the K-wide step takes longer
+to compile (measured on a 2-core CPU, K = 12: 0.44× overall). So by default (`auto_mode`) a sweep
+trains the points one by one on a CPU and vmapped on a GPU or TPU; `--vmapped` / `--sequential`
+choose either, and `--speedup` measures both on the machine at hand.
 
 Each point keeps the parameters of its best validation epoch (early stopping per point, exactly as
 `cforce.train` would); its test MAE is measured with those. Writes:
@@ -195,11 +198,23 @@ def results_table(rows: Sequence[dict]) -> str:
   return '\n'.join(lines) + '\n'
 
 
+def auto_mode(platform: str | None = None) -> str:
+  """The default way to train a grid: 'sequential' on a CPU (where the vmapped grid is slower overall,
+  see the module docstring), 'vmapped' on an accelerator. `platform` defaults to JAX's default device's."""
+  platform = platform or jax.devices()[0].platform
+  return 'sequential' if platform == 'cpu' else 'vmapped'
+
+
 def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
               alphas: Sequence[float] | None = None, betas: Sequence[float] | None = None,
-              mode: str = 'vmapped') -> dict:
-  """Trains the grid ('vmapped', 'sequential', or 'both' to measure the speed-up) and writes DIR's
-  results; returns {'rows', 'timing_s', 'speedup', 'max_abs_diff_val_mae'}."""
+              mode: str = 'auto') -> dict:
+  """Trains the grid ('vmapped', 'sequential', 'both' to measure the speed-up, or 'auto' =
+  `auto_mode()`) and writes DIR's results; returns {'mode', 'rows', 'timing_s', 'speedup',
+  'max_abs_diff_val_mae'}."""
+  if mode == 'auto':
+    mode = auto_mode()
+  if mode not in ('vmapped', 'sequential', 'both'):
+    raise ConfigError(f"sweep mode: one of 'auto', 'vmapped', 'sequential', 'both', got {mode!r}")
   config = experiment.resolve_config(config)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
@@ -211,7 +226,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
   for m in (('vmapped', 'sequential') if mode == 'both' else (mode,)):
     rows[m], timing[m] = fit_grid(config, data, points, vmapped=m == 'vmapped')
   main_rows = rows.get('vmapped') or rows['sequential']
-  out = {'points': len(points), 'rows': [{k: v for k, v in r.items() if k != 'params'} for r in main_rows],
+  out = {'mode': mode, 'points': len(points), 'rows': [{k: v for k, v in r.items() if k != 'params'} for r in main_rows],
          'timing_s': timing}
   if mode == 'both':
     out['speedup'] = timing['sequential']['total_s'] / timing['vmapped']['total_s']
@@ -248,16 +263,17 @@ def main(argv: Sequence[str] | None = None) -> int:
   flags.DEFINE_string('alpha', None, 'comma-separated α values (default config.sweep.alpha)', flag_values=fv)
   flags.DEFINE_string('beta', None, 'comma-separated β values, N (default config.sweep.beta)', flag_values=fv)
   flags.DEFINE_boolean('sequential', False, 'train the points one by one (no vmap)', flag_values=fv)
+  flags.DEFINE_boolean('vmapped', False, 'train the points as one vmapped model', flag_values=fv)
   flags.DEFINE_boolean('speedup', False, 'train both ways and report the vmap speed-up', flag_values=fv)
   print_help_if_asked(argv, fv, 'python -m cforce.sweep --config experiments/X.py --workdir DIR '
-                      '[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--sequential | --speedup]')
+                      '[--alpha 0,1,10,100] [--beta 1.5,2.75,5] [--vmapped | --sequential | --speedup]')
   config = experiment.parse_config_flags(argv, fv, holder)
   if not fv.workdir:
     raise ConfigError('--workdir: required (the sweep output folder)')
-  if fv.sequential and fv.speedup:
-    raise ConfigError('--sequential and --speedup exclude each other')
+  if fv.sequential + fv.speedup + fv.vmapped > 1:
+    raise ConfigError('--vmapped, --sequential and --speedup exclude each other')
   experiment.enable_compilation_cache()
-  mode = 'both' if fv.speedup else 'sequential' if fv.sequential else 'vmapped'
+  mode = 'both' if fv.speedup else 'sequential' if fv.sequential else 'vmapped' if fv.vmapped else 'auto'
   out = run_sweep(config, fv.workdir, alphas=_floats(fv.alpha, 'alpha'), betas=_floats(fv.beta, 'beta'),
                   mode=mode)
   print(out['table'], end='')

@@ -26,6 +26,15 @@ epoch. A second `cforce.train` on the same run directory while one runs is refus
 
 `--folds` trains every cross-validation fold (data.split='kfold') in DIR/fold<k> and reports the mean ±
 std of the test metrics in DIR/cv.json.
+
+Devices and processes (cforce.parallel): a run is data-parallel over every device JAX sees
+(`train.devices` for fewer). Several processes — one per host, or per GPU — join one run with
+`--coordinator_address HOST:PORT --num_processes N --process_id I` (JAX's distributed runtime), or with
+`--distributed_auto` where JAX detects the job (SLURM, Open MPI, Cloud TPU). Every process runs the
+same command on the same DIR, which must be on a shared file system. Each process builds only its
+own rows of every batch. Process 0 holds the lock and writes the config, the log and TensorBoard.
+All of them write the Orbax checkpoints together, and resume from them together. The test-split
+evaluation then runs in one process: `python -m cforce.evaluate --workdir DIR`.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ from ml_collections import config_flags
 
 from cforce import baselines as baselines_lib
 from cforce import experiment
+from cforce import parallel
 from cforce import training
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
 
@@ -54,6 +64,12 @@ def _define_flags(argv: Sequence[str]):
                        'logging fields (any other change is refused)', flag_values=fv)
   flags.DEFINE_boolean('folds', False, 'train every cross-validation fold (data.split=kfold) and report '
                        'mean ± std', flag_values=fv)
+  flags.DEFINE_string('coordinator_address', '', 'multi-process run: host:port of process 0 '
+                      '(jax.distributed)', flag_values=fv)
+  flags.DEFINE_integer('num_processes', 0, 'multi-process run: number of processes', flag_values=fv)
+  flags.DEFINE_integer('process_id', -1, 'multi-process run: this process, 0 .. num_processes-1', flag_values=fv)
+  flags.DEFINE_boolean('distributed_auto', False, 'multi-process run described by the cluster (SLURM, Open MPI, '
+                       'TPU): jax.distributed detects it', flag_values=fv)
   return fv, holder
 
 
@@ -77,6 +93,10 @@ def main(argv: Sequence[str] | None = None) -> int:
   if not fv.workdir:
     raise ConfigError('--workdir: required (the run directory)')
   experiment.enable_compilation_cache()
+  distributed = parallel.initialize(fv.coordinator_address, fv.num_processes, fv.process_id,
+                                    fv.distributed_auto)
+  if distributed and fv.folds:
+    raise ConfigError('--folds: one process at a time (train the folds one after the other instead)')
   if fv.folds:
     s = training.train_folds(config, fv.workdir, allow_changes=fv.allow_changes)
     for m in [k for k in s if k != 'folds']:
@@ -89,7 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
           else 'no validation split (the last epoch is kept)')
   print(f'{config.model.name}: {res["epochs"]} epochs ({res["step"]} steps), {best}; '
         f'{time.time() - t0:.0f} s in all (data, features, training, evaluation)')
-  _print_summary(res)
+  if parallel.is_primary():
+    _print_summary(res)
   return 0
 
 

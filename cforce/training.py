@@ -32,6 +32,7 @@ from cforce import evaluation
 from cforce import experiment
 from cforce import lock
 from cforce import losses
+from cforce import parallel
 from cforce.errors import CforceError, ConfigError
 from cforce.io import atomic_write_text, to_json
 from cforce.models import estimator
@@ -167,11 +168,24 @@ def make_train_step(model, tx: optax.GradientTransformation, config):
   return step
 
 
+class _NoWriter:
+  """The TensorBoard writer of a process other than 0: logs nothing."""
+
+  def add_scalar(self, *args, **kwargs):
+    pass
+
+  def flush(self):
+    pass
+
+  def close(self):
+    pass
+
+
 def _log(workdir: pathlib.Path, writer, record: dict) -> None:
   with open(workdir / 'metrics.jsonl', 'a') as f:
     f.write(to_json(record) + '\n')
   for k, v in record.items():
-    if k not in ('epoch', 'step') and isinstance(v, (int, float)) and math.isfinite(v):
+    if k not in ('epoch', 'step', 'devices', 'processes') and isinstance(v, (int, float)) and math.isfinite(v):
       writer.add_scalar(k, v, record['step'])
   writer.flush()
 
@@ -180,7 +194,7 @@ def _log(workdir: pathlib.Path, writer, record: dict) -> None:
 # it logs, not what a step computes. With a warm-up + cosine schedule the length sets the schedule, so
 # there it may not change either.
 RESUMABLE = ('train.epochs', 'train.steps', 'train.evaluate', 'train.eval_every', 'train.log_train_mae',
-             'train.keep_checkpoints', 'train.early_stopping_patience')
+             'train.keep_checkpoints', 'train.early_stopping_patience', 'train.devices')
 
 
 def _flat(d: Mapping, prefix: str = '') -> dict:
@@ -260,16 +274,23 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
   if workdir.exists() and not workdir.is_dir():
     raise ConfigError(f'{workdir}: is a file, not a run directory')
   workdir.mkdir(parents=True, exist_ok=True)
+  if not parallel.is_primary():  # process 0 holds the run directory's lock for the whole job
+    return _train(config, workdir, data, allow_changes)
   with lock.exclusive(workdir / lock.LOCK_NAME, 'run directory'):
     return _train(config, workdir, data, allow_changes)
 
 
 def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[State, experiment.Data]:
   """The body of `train`, run under the run directory's lock."""
-  if check_rerun(workdir, config, allow_changes):
+  mesh = parallel.make_mesh(int(config.train.get('devices', 0)))
+  parallel.check_batch_size(int(config.train.batch_size), mesh)  # before anything is written
+  primary = parallel.is_primary()
+  if check_rerun(workdir, config, allow_changes) and primary:
     ckpt_lib.save_config(workdir, config)
-  data = data or experiment.load_data(config)
-  if data.info.get('params') and not (workdir / 'preprocess.json').exists():
+  # Process 0 builds what is missing (dataset, feature cache) before the others read it.
+  with parallel.primary_first('cforce-data'):
+    data = data or experiment.load_data(config)
+  if primary and data.info.get('params') and not (workdir / 'preprocess.json').exists():
     # What cforce.stream must do to a live frame to feed this run exactly what training saw.
     atomic_write_text(workdir / 'preprocess.json', json.dumps(data.info['params'], indent=2) + '\n')
   if not data.split.train:
@@ -282,9 +303,15 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   if ckpts.latest_step() is not None:
     state, step = ckpts.restore(state, 'latest')
     print(f'cforce: resuming {workdir} from step {step} (epoch {int(state["epoch"])})', file=sys.stderr)
-  _truncate_log(workdir, int(state['epoch_logged']))
+  if primary:
+    _truncate_log(workdir, int(state['epoch_logged']))
 
-  step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0)
+  where = parallel.describe(mesh)
+  state = parallel.replicate(state, mesh)
+  step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0,
+                    in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh),
+                                  parallel.replicated(mesh), parallel.replicated(mesh)),
+                    out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)))
   predict_fn = jax.jit(experiment.make_predict(model, config))
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
   patience = config.train.early_stopping_patience
@@ -292,9 +319,11 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   # On resume, TensorBoard hides what the previous process logged after the checkpoint it resumes
   # from (those steps are trained again), as the metrics log is truncated to it.
   resumed = int(state['step'])
-  writer = SummaryWriter(str(workdir / 'tensorboard'), purge_step=resumed + 1 if resumed else None)
+  writer = (SummaryWriter(str(workdir / 'tensorboard'), purge_step=resumed + 1 if resumed else None)
+            if primary else _NoWriter())
+  rows = parallel.process_rows(int(config.train.batch_size)) if jax.process_count() > 1 else None
   bar = tqdm(total=steps_per_epoch * epochs, initial=int(state['step']), unit='step',
-             desc=config.model.name, file=sys.stderr, dynamic_ncols=True)
+             desc=config.model.name, file=sys.stderr, dynamic_ncols=True, disable=not primary)
   total_count = None
   try:
     for epoch in range(int(state['epoch']), epochs):
@@ -302,8 +331,8 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
         break
       if total_count is None:  # the first epoch since the last log line
         t0, total_count = time.time(), [0.0, 0]
-      for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch)[1]:
-        state, loss = step_fn(state, batch, alpha, beta)
+      for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch, rows=rows)[1]:
+        state, loss = step_fn(state, parallel.shard_batch(batch, mesh), alpha, beta)
         loss = float(loss)
         if not math.isfinite(loss):
           last = ckpts.latest_step()
@@ -316,12 +345,14 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
         bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
       state['epoch'] = jnp.int32(epoch + 1)
       if (epoch + 1) % every and epoch + 1 < epochs:
+        state = parallel.replicate(state, mesh)
         continue  # validation, checkpoint and log line every `every` epochs and after the last
       since = epoch + 1 - int(state['epoch_logged'])
       record = {'epoch': epoch + 1, 'step': int(state['step']),
-                'train_loss': total_count[0] / max(total_count[1], 1)}
+                'train_loss': total_count[0] / max(total_count[1], 1),
+                'devices': where['devices'], 'processes': where['processes']}
       total_count = None
-      variables = experiment.variables_of(state)
+      variables = parallel.local_copy(experiment.variables_of(state))  # every process validates alike
       if config.train.get('log_train_mae', True):
         record['train_mae'] = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.train,
                                                               config), data, data.split.train)['mae']
@@ -338,7 +369,9 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
       state['stopped'] = jnp.int32(bool(patience) and int(state['bad_epochs']) >= patience)
       state['epoch_logged'] = jnp.int32(epoch + 1)
       record['time_s'] = time.time() - t0
-      _log(workdir, writer, record)  # before the checkpoint: a kill between the two repeats this epoch
+      if primary:
+        _log(workdir, writer, record)  # before the checkpoint: a kill between the two repeats this epoch
+      state = parallel.replicate(state, mesh)  # the bookkeeping set above joins the mesh
       ckpts.save(int(state['step']), state, metrics={'val_mae': float(val)}, is_best=improved)
       bar.set_postfix(epoch=epoch + 1, loss=f'{record["train_loss"]:.4f}',
                       val_mae=f'{record.get("val_mae", float("nan")):.4f}')
@@ -360,8 +393,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   state, data = train(config, workdir, allow_changes=allow_changes)
   out = {'workdir': str(workdir), 'step': int(state['step']), 'epochs': int(state['epoch']),
          'best_val_mae': float(state['best_val']) if data.split.val else float('nan')}
-  if config.train.evaluate:
+  if config.train.evaluate and jax.process_count() == 1:
     out['test'] = evaluation.evaluate(workdir, checkpoint='best', split='test', data=data)
+  elif config.train.evaluate and parallel.is_primary():
+    print(f'cforce: a multi-process run is evaluated afterwards, in one process: python -m cforce.evaluate '
+          f'--workdir {workdir}', file=sys.stderr)
   return out
 
 

@@ -8,8 +8,6 @@ import jax
 import numpy as np
 import pytest
 
-import tinydata
-from cforce import experiment
 from cforce.models import estimator
 from cforce.models import features as features_lib
 
@@ -40,15 +38,9 @@ def test_truth_targets_convert_units():
   np.testing.assert_allclose(t[0, 4:7], [8 / 32, 3.5 / 8, 1.5 / 8])  # area fraction, centroid in widths
 
 
-@pytest.fixture(scope='module')
-def simulated(tmp_path_factory):
-  root = tmp_path_factory.mktemp('sim')
-  return root, tinydata.simulate_and_prepare(root, 5, seed=4)
-
-
 @pytest.mark.parametrize('modality', ['shape', 'flow'])
-def test_pretrained_backbone_learns_and_loads_through_model_backbone_weights(simulated, tmp_path, modality):
-  root, prepared = simulated
+def test_pretrained_backbone_learns_and_loads_through_model_backbone_weights(simulated_small, tmp_path, modality):
+  root, prepared = simulated_small, simulated_small / 'prepared'
   c = __import__('tiny').get_config('lstm_mfn')
   c.data.raw_dir, c.data.dir, c.data.image_size = str(root / 'raw'), str(prepared), 16
   out = tmp_path / f'w_{modality}'

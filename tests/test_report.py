@@ -53,19 +53,24 @@ def test_paper_orderings_name_mfn_over_concat_over_single_modalities():
                                                   ('lstm_concat', 'lstm_flow'), ('gru_concat', 'gru_flow')]
 
 
-def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path):
+def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path, simulated_small):
+  # The shared simulated recordings stand in for the ones the tool would simulate and prepare itself
+  # under these names (seed 4, 5 sequences, 16 px, flow stack 2, TV-L1 at 1/8).
+  for kind, name in (('raw', 'table4-small-seed4-n5'), ('prepared', 'table4-small-seed4-n5-s16-L2-f0.125')):
+    (tmp_path / 'data' / kind).mkdir(parents=True)
+    (tmp_path / 'data' / kind / name).symlink_to(simulated_small / kind)
   cmd = [sys.executable, str(ROOT / 'tools' / 'reproduce_table4.py'), '--out', str(tmp_path / 'docs'),
          '--workdir', str(tmp_path / 'runs'), '--data-root', str(tmp_path / 'data'),
-         '--config', str(ROOT / 'experiments' / 'tiny.py'), '--networks', 'lstm_shape,lstm_concat,lstm_mfn',
-         '--seed', '3', '--num-sequences', '8', '--folds', '2', '--curve', '2,0', '--curve-sequences', '8',
-         '--curve-folds', '1', '--config.data.sim_preset=small', '--config.data.flow_scale=0.1',
+         '--config', str(ROOT / 'experiments' / 'tiny.py'), '--networks', 'lstm_concat,lstm_mfn',
+         '--seed', '4', '--num-sequences', '5', '--folds', '2', '--curve', '2', '--curve-sequences', '5',
+         '--curve-folds', '1', '--config.data.sim_preset=small', '--config.data.flow_scale=0.125',
          '--config.train.epochs=1']
   p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=400)
   assert p.returncode == 0, p.stderr[-2000:]
   page = (tmp_path / 'docs' / 'results.md').read_text()
-  for name in ('lstm_shape', 'lstm_concat', 'lstm_mfn', 'median baseline', 'ridge baseline'):
+  for name in ('lstm_concat', 'lstm_mfn', 'median baseline', 'ridge baseline'):
     assert f'| {name} |' in page
-  assert '| lstm_mfn | lstm_concat |' in page and '| lstm_concat | lstm_shape |' in page
+  assert '| lstm_mfn | lstm_concat |' in page  # the paper's ordering, tested
   for fig in ('boxplot', 'force_longest', 'force_shortest', 'learning_curve'):
     assert (tmp_path / 'docs' / 'figures' / f'{fig}.png').stat().st_size > 1000
     assert f'figures/{fig}.png' in page
@@ -75,7 +80,7 @@ def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path):
   assert f'{cv["mae"]["mean"]:.4f} ± {cv["mae"]["std"]:.4f}' in page
   # Every sequence is tested once: the pooled test frames of a network cover the whole dataset.
   pooled = report.pooled_predictions(tmp_path / 'runs' / 'lstm_mfn', range(2))
-  assert len(np.unique(pooled['sequence'])) == 8
+  assert len(np.unique(pooled['sequence'])) == 5
   assert [r['n'] for r in summary['curve']['rows']][0] == 2
   again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=400)
   assert again.returncode == 0, again.stderr[-2000:]

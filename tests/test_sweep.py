@@ -57,3 +57,12 @@ def test_grid_values_out_of_range_are_refused():
     sweep.grid_points([-1.0], [2.75])
   with pytest.raises(ConfigError, match='--beta.*> 0 N'):
     sweep.grid_points([0.0], [0.0])
+
+
+def test_the_default_mode_trains_sequentially_on_a_cpu_and_vmapped_on_an_accelerator():
+  assert sweep.auto_mode('cpu') == 'sequential'
+  assert sweep.auto_mode('gpu') == sweep.auto_mode('tpu') == 'vmapped'
+  assert sweep.auto_mode() == 'sequential'  # this machine's JAX runs on its CPU
+  from cforce.errors import ConfigError  # pylint: disable=g-import-not-at-top
+  with pytest.raises(ConfigError, match="sweep mode: one of 'auto'"):
+    sweep.run_sweep(None, '/nonexistent', mode='fast')

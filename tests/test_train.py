@@ -92,6 +92,23 @@ def test_run_resume_identical(data_dir, tmp_path):
   assert [r['step'] for r in log2] == [r['step'] for r in log]
 
 
+def _events(folder):
+  """Every tensorboardX event of the files in `folder`, in file order (TFRecord framing)."""
+  import struct
+  from tensorboardX.proto import event_pb2
+  out = []
+  for f in sorted(pathlib.Path(folder).glob('events.out.tfevents.*')):
+    data = f.read_bytes()
+    i = 0
+    while i < len(data):
+      (n,) = struct.unpack('<Q', data[i:i + 8])
+      e = event_pb2.Event()
+      e.ParseFromString(data[i + 12:i + 12 + n])
+      out.append(e)
+      i += 12 + n + 4
+  return out
+
+
 def test_a_rerun_with_another_config_is_refused_and_changes_nothing(data_dir, tmp_path, capsys):
   run = tmp_path / 'run'
   training.train(experiment.resolve_config(_config(data_dir, epochs=1)), run)
@@ -111,9 +128,15 @@ def test_a_rerun_with_another_config_is_refused_and_changes_nothing(data_dir, tm
   # A kill after an epoch's log line and before its checkpoint: the line is there, the checkpoint not.
   with open(run / 'metrics.jsonl', 'a') as f:
     f.write(json.dumps({'epoch': 2, 'step': 999, 'train_loss': 1.0}) + '\n{"epoch": 3, "st')
+  first = json.loads(log.decode().splitlines()[-1])['step']
+  assert not [e for e in _events(run / 'tensorboard') if e.HasField('session_log')]
   state, _ = training.train(more, run, allow_changes=True)
   lines = [json.loads(l) for l in (run / 'metrics.jsonl').read_text().splitlines()]
   assert [r['epoch'] for r in lines] == [1, 2] and lines[1]['step'] == int(state['step']) != 999
+  # TensorBoard is told to hide the steps after the checkpoint the run resumed from, as the log is.
+  starts = [e.step for e in _events(run / 'tensorboard')
+            if e.HasField('session_log') and e.session_log.status == e.session_log.START]
+  assert starts == [first + 1]
   assert json.loads((run / 'config.json').read_text())['train']['epochs'] == 2
   c = _config(data_dir, epochs=3)
   c.optim.schedule = 'warmup_cosine'
@@ -377,31 +400,3 @@ def test_steps_set_the_duration():
   assert training.duration(c, 10) == (3, 3)
   c.train.steps = 20
   assert training.duration(c, 10) == (7, 3)  # 20 steps of 3 per epoch, rounded up to whole epochs
-
-
-def _events(folder):
-  """Every tensorboardX event of the files in `folder`, in file order (TFRecord framing)."""
-  import struct
-  from tensorboardX.proto import event_pb2
-  out = []
-  for f in sorted(pathlib.Path(folder).glob('events.out.tfevents.*')):
-    data = f.read_bytes()
-    i = 0
-    while i < len(data):
-      (n,) = struct.unpack('<Q', data[i:i + 8])
-      e = event_pb2.Event()
-      e.ParseFromString(data[i + 12:i + 12 + n])
-      out.append(e)
-      i += 12 + n + 4
-  return out
-
-
-def test_a_resumed_run_tells_tensorboard_to_hide_what_follows_its_checkpoint(data_dir, tmp_path):
-  run = tmp_path / 'run'
-  state, _ = training.train(experiment.resolve_config(_config(data_dir, epochs=1)), run)
-  first = int(state['step'])
-  assert not [e for e in _events(run / 'tensorboard') if e.HasField('session_log')]
-  training.train(experiment.resolve_config(_config(data_dir, epochs=2)), run, allow_changes=True)
-  starts = [e.step for e in _events(run / 'tensorboard')
-            if e.HasField('session_log') and e.session_log.status == e.session_log.START]
-  assert starts == [first + 1]  # TensorBoard purges events at steps >= this one logged before

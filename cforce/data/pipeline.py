@@ -252,15 +252,18 @@ def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str]
 
 
 def collate(items: Sequence[Mapping[str, np.ndarray]], batch_size: int,
-            pad_multiple: int) -> dict[str, np.ndarray]:
+            pad_multiple: int, t_pad: int | None = None) -> dict[str, np.ndarray]:
   """Pads per-sequence arrays (leading axis T) into one batch.
 
   Returns every key of the items as (batch_size, T_pad, ...) zero-padded arrays plus `mask`
-  (batch_size, T_pad) bool; rows past len(items) are empty (mask all False).
+  (batch_size, T_pad) bool; rows past len(items) are empty (mask all False). T_pad is `t_pad` when
+  given (one process's rows of a global batch padded like the rest), else the longest item's length
+  rounded up to `pad_multiple`. `items` may be empty only with `t_pad`.
   """
-  if not items or len(items) > batch_size:
+  if (not items and t_pad is None) or len(items) > batch_size:
     raise ValueError(f'need 1..{batch_size} sequences, got {len(items)}')
-  t_pad = pad_length(max(len(it['force']) for it in items), pad_multiple)
+  if t_pad is None:
+    t_pad = pad_length(max(len(it['force']) for it in items), pad_multiple)
   out = {}
   for key in items[0]:
     first = items[0][key]
@@ -298,10 +301,21 @@ def random_windows(length: int, *, seed: int, epoch: int, prepare=None):
 
 
 def iterate_batches(items: Sequence[Mapping[str, np.ndarray]], batches: Sequence[Sequence[int]],
-                    batch_size: int, pad_multiple: int,
-                    prepare=None) -> Iterator[dict[str, np.ndarray]]:
+                    batch_size: int, pad_multiple: int, prepare=None,
+                    rows: tuple[int, int] | None = None) -> Iterator[dict[str, np.ndarray]]:
   """Yields `collate` of each index list; `prepare(item) -> item` runs per sequence first (e.g. flow
-  stacking), so only one batch's worth of stacked flow is in memory at a time."""
+  stacking), so only one batch's worth of stacked flow is in memory at a time.
+
+  With `rows` = (start, stop) only those rows of each batch are built (this process's share of a
+  global batch: stop − start rows, padded to the whole batch's length), and only their sequences
+  are read.
+  """
   for b in batches:
-    seqs = [items[i] if prepare is None else prepare(items[i]) for i in b]
-    yield collate(seqs, batch_size, pad_multiple)
+    if rows is None:
+      seqs = [items[i] if prepare is None else prepare(items[i]) for i in b]
+      yield collate(seqs, batch_size, pad_multiple)
+      continue
+    start, stop = rows
+    t_pad = pad_length(max(len(items[i]['force']) for i in b), pad_multiple)
+    seqs = [items[i] if prepare is None else prepare(items[i]) for i in list(b)[start:stop]]
+    yield collate(seqs, stop - start, pad_multiple, t_pad=t_pad)

@@ -1,0 +1,122 @@
+"""cforce.parallel: data-parallel training on a device mesh and over several processes (JAX's
+distributed runtime) trains what one device trains, and resumes."""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import tinydata
+from cforce import checkpoint
+from cforce import parallel
+from cforce.errors import ConfigError
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+  with socket.socket() as s:
+    s.bind(('localhost', 0))
+    return s.getsockname()[1]
+
+
+def _train(data_dir, workdir, epochs=3, *extra, host_devices=4, env_extra=None):
+  """Starts `cforce.train` on the tiny lstm_mfn (dropout on: its masks must not depend on the split
+  either) in a process that sees `host_devices` CPU devices (0: no XLA flag)."""
+  env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
+  env['JAX_PLATFORMS'] = 'cpu'
+  if host_devices:
+    env['XLA_FLAGS'] = f'--xla_force_host_platform_device_count={host_devices}'
+  cmd = [sys.executable, '-m', 'cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_mfn'),
+         '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
+         f'--config.train.epochs={epochs}', '--config.model.dropout=0.1', *extra]
+  return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+
+
+def _two_processes(data_dir, workdir, epochs, *extra):
+  port = _free_port()
+  return [_train(data_dir, workdir, epochs, '--config.train.batch_size=4', f'--coordinator_address=localhost:{port}',
+                 '--num_processes=2', f'--process_id={i}', *extra, host_devices=0) for i in range(2)]
+
+
+def _wait(procs):
+  outs = []
+  for p in procs:
+    out, err = p.communicate(timeout=500)
+    assert p.returncode == 0, err[-3000:]
+    outs.append((out, err))
+  return outs
+
+
+def _log(workdir):
+  return [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
+
+
+def _params(workdir):
+  state, step = checkpoint.Checkpoints(workdir).restore_raw('latest')
+  return step, [np.asarray(x) for x in jax.tree_util.tree_leaves(state['params'])]
+
+
+def _same_run(a_dir, b_dir):
+  a, b = _log(a_dir), _log(b_dir)
+  assert len(a) == len(b) == 3
+  for key in ('train_loss', 'train_mae', 'val_mae'):
+    np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, atol=1e-7)
+  (step_a, pa), (step_b, pb) = _params(a_dir), _params(b_dir)
+  assert step_a == step_b and len(pa) == len(pb)
+  for x, y in zip(pa, pb):
+    np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+
+
+def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
+  data_dir = tinydata.write_tiny_dataset(tmp_path / 'prepared')
+  one, four, two = tmp_path / 'one', tmp_path / 'four', tmp_path / 'two'
+  procs = [_train(data_dir, one, 3, '--config.train.batch_size=4', '--config.train.devices=1'),
+           _train(data_dir, four, 3, '--config.train.batch_size=4'),
+           *_two_processes(data_dir, two, 3)]
+  _wait(procs)
+  assert [(r['devices'], r['processes']) for r in _log(one)] == [(1, 1)] * 3
+  assert [(r['devices'], r['processes']) for r in _log(four)] == [(4, 1)] * 3  # every device by default
+  assert [(r['devices'], r['processes']) for r in _log(two)] == [(2, 2)] * 3  # one log, from process 0
+  _same_run(one, four)
+  _same_run(one, two)
+
+  # A multi-process job leaves the test-split evaluation to one process afterwards, which reads the
+  # checkpoint the two processes wrote; a batch that does not split over the devices is one line.
+  assert not (two / 'eval').exists() and (one / 'eval' / 'metrics.json').is_file()
+  evaluate = subprocess.Popen([sys.executable, '-m', 'cforce.evaluate', '--workdir', str(two)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+  uneven = _train(data_dir, tmp_path / 'uneven', 1, '--config.train.batch_size=6')
+  _, err = uneven.communicate(timeout=300)
+  assert not (tmp_path / 'uneven' / 'config.json').exists()  # refused before anything is written
+  assert uneven.returncode == 2 and err.strip().splitlines() == [
+      'cforce: error: train.batch_size: 6 sequences do not split over 4 devices (train.devices); '
+      'use a multiple of 4'], err
+  _wait([evaluate])
+  np.testing.assert_allclose(json.loads((two / 'eval' / 'metrics.json').read_text())['mae'],
+                             json.loads((one / 'eval' / 'metrics.json').read_text())['mae'], rtol=1e-5)
+
+  # Both processes resume from their checkpoint for one more epoch.
+  (_, err0), _ = _wait(_two_processes(data_dir, two, 4, '--allow_changes'))
+  assert 'resuming' in err0
+  log = _log(two)
+  assert [r['epoch'] for r in log] == [1, 2, 3, 4] and log[-1]['step'] > log[-2]['step']
+
+
+def test_mesh_size_and_the_distributed_flags_are_checked():
+  mesh = parallel.make_mesh(1)
+  parallel.check_batch_size(3, mesh)  # one device takes any batch
+  assert parallel.describe(mesh)['devices'] == 1 and parallel.describe(mesh)['processes'] == 1
+  with pytest.raises(ConfigError, match='train.devices: 64 asked for, 1 cpu'):
+    parallel.make_mesh(64)
+  assert parallel.initialize() is False  # no flags: a single-process run
+  with pytest.raises(ConfigError, match='need --coordinator_address'):
+    parallel.initialize(num_processes=2, process_id=0)
+  with pytest.raises(ConfigError, match='need 0 <= id < number of processes'):
+    parallel.initialize('localhost:1', num_processes=2, process_id=2)
