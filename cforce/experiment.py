@@ -141,7 +141,8 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
   if config.model.backbone.frozen:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
-                                     cache_dir=config.data.features_dir, seed=config.seed)
+                                     cache_dir=config.data.features_dir or os.path.join(data_dir, 'features'),
+                                     seed=config.seed)
     items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry)
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
