@@ -71,7 +71,9 @@ def _same_run(a_dir, b_dir):
   (step_a, pa), (step_b, pb) = _params(a_dir), _params(b_dir)
   assert step_a == step_b and len(pa) == len(pb)
   for x, y in zip(pa, pb):
-    np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+    # Float summation order differs between the splits; Adam's normalised step turns a last-digit
+    # gradient difference on a near-zero gradient into ~1e-6 of a parameter (seen: 3e-6).
+    np.testing.assert_allclose(y, x, rtol=1e-4, atol=2e-5)
 
 
 def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
