@@ -352,7 +352,9 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
                 'train_loss': total_count[0] / max(total_count[1], 1),
                 'devices': where['devices'], 'processes': where['processes']}
       total_count = None
-      variables = parallel.local_copy(experiment.variables_of(state))  # every process validates alike
+      variables = experiment.variables_of(state)
+      if jax.process_count() > 1:  # each process validates on its own device, without collectives
+        variables = parallel.local_copy(variables)
       if config.train.get('log_train_mae', True):
         record['train_mae'] = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.train,
                                                               config), data, data.split.train)['mae']

@@ -81,10 +81,6 @@ def network_config(spec: str, network: str, overrides, *, seed: int, num_sequenc
   return c
 
 
-def _labels(config) -> tuple[str, str, str]:
-  return evaluation.row_labels(config)
-
-
 def _curve(args, best: str, overrides, log) -> dict:
   rows = []
   for n in args.curve:
@@ -187,7 +183,7 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
   comparisons = [(a, b, report.paired_comparison([m['mae'] for m in results[a]['folds']],
                                                  [m['mae'] for m in results[b]['folds']], seq_mae[a], seq_mae[b]))
                  for a, b in report.paper_orderings(nets)]
-  rows = [(n, _labels(configs[n]), results[n]['folds']) for n in nets]
+  rows = [(n, evaluation.row_labels(configs[n]), results[n]['folds']) for n in nets]
   c0 = configs[best]
   d, m = c0.data, c0.model
   num_frames = len(first['target'])
