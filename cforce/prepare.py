@@ -17,6 +17,11 @@ bilinear) and is the one knob that trades accuracy for time; the default 1.0 is 
 resolution. Every stage is jit-compiled once per frame size and runs frame by frame (TV-L1 per frame
 pair), dispatched asynchronously.
 
+Beam: with `beam` (`--beam`, pipeline options passed through `--beam-options`) the per-recording work
+runs as an Apache Beam pipeline, one element per recording, and TFDS's Beam writer shards the
+dataset, on the runner the options name: by default the DirectRunner with one worker process per CPU
+core. The cache, the identity check and the dataset written are the same as without Beam.
+
 Reruns: each recording's example is cached in <out>/cache/<name>-<key>.npz, the key hashing the
 recording's bytes and every parameter, so an interrupted run resumes where it stopped; a finished
 dataset whose metadata shows the same parameters and recordings is left alone. The dataset is built in
@@ -32,6 +37,7 @@ import contextlib
 import hashlib
 import inspect
 import json
+import logging
 import os
 import pathlib
 import shutil
@@ -260,6 +266,115 @@ def _load_example(path: pathlib.Path) -> tuple[dict[str, Any], dict[str, int]]:
 
 
 # --------------------------------------------------------------------------------------------------
+# Computing the examples: in this process, or as a Beam pipeline.
+
+
+def _compute_locally(todo: list[pathlib.Path], entries: Mapping[str, pathlib.Path],
+                     params: Mapping[str, Any], *, progress: bool, done: int) -> None:
+  """Computes each recording of `todo` into its cache entry, one after another."""
+  with tqdm.tqdm(total=done + len(todo), initial=done, desc="prepare", unit="rec",
+                 disable=not progress) as bar:
+    for p in todo:
+      rec = recording_lib.load_recording(p)
+      bar.set_postfix_str(p.name)
+      with tqdm.tqdm(total=max(rec.num_frames - 1, 0), desc=f"flow {p.name}", unit="frame",
+                     leave=False, disable=not progress) as frame_bar:
+        example, stats = compute_example(rec, params, frame_bar if progress else None)
+      _save_example(entries[p.name], example, stats)
+      bar.update(1)
+
+
+# The DirectRunner's multi-process mode: every core works on its own recordings. Its workers log
+# every bundle and their own start-up flags; errors still show. The options a user passes override
+# these, so any other runner takes them as given.
+DEFAULT_BEAM_OPTIONS = {"runner": "DirectRunner", "direct_running_mode": "multi_processing",
+                        "direct_num_workers": "0", "default_sdk_harness_log_level": "ERROR"}
+
+
+@contextlib.contextmanager
+def _quiet(*names: str) -> Iterator[None]:
+  """Raises these loggers to ERROR for the duration (Beam's warnings about its own internals)."""
+  loggers = [logging.getLogger(n) for n in names]
+  levels = [lg.level for lg in loggers]
+  for lg in loggers:
+    lg.setLevel(logging.ERROR)
+  try:
+    yield
+  finally:
+    for lg, level in zip(loggers, levels):
+      lg.setLevel(level)
+
+
+def _import_beam():
+  try:
+    with _quiet(""):  # Beam warns at import about Google Cloud clients a local pipeline never uses
+      import apache_beam as beam
+  except ImportError as e:
+    raise ConfigError("--beam needs Apache Beam, which is not installed: "
+                      "pip install 'cforce[beam]'") from e
+  return beam
+
+
+def beam_options(spec: str) -> Any:
+  """Beam pipeline options from TFDS's comma-separated form, over `DEFAULT_BEAM_OPTIONS`.
+
+  Args:
+    spec: e.g. "direct_num_workers=2" or "runner=FlinkRunner,flink_master=host:8081"; "" for the
+      defaults. Flags without a value ("save_main_session") are switched on.
+
+  Returns:
+    An `apache_beam.options.pipeline_options.PipelineOptions`.
+
+  Raises:
+    ConfigError: an option that no Beam options class knows (Beam itself would drop it with a
+      warning), or Apache Beam not installed.
+  """
+  beam = _import_beam()
+  given = {}
+  for item in filter(None, (i.strip() for i in spec.split(","))):
+    key, sep, value = item.partition("=")
+    given[key.strip().lstrip("-")] = value.strip() if sep else None
+  merged = {**DEFAULT_BEAM_OPTIONS, **given}
+  flags = [f"--{k}" if v is None else f"--{k}={v}" for k, v in merged.items()]
+  options = beam.options.pipeline_options.PipelineOptions(flags)
+  with _quiet("apache_beam"):  # it would warn of the unknown ones before the error below names them
+    known = options.get_all_options(retain_unknown_options=False)
+    everything = options.get_all_options(retain_unknown_options=True)
+  unknown = sorted(k for k in everything if k not in known)
+  if unknown:
+    raise ConfigError(f"--beam-options: unknown Beam pipeline option(s) {', '.join(unknown)}")
+  return options
+
+
+def _compute_into_cache(job: tuple[str, str], params: Mapping[str, Any]) -> str:
+  """A Beam worker's step: one recording (its folder) into its cache entry; returns the entry."""
+  path, entry = job
+  if not os.path.exists(entry):  # a bundle that a runner retries finds the work done
+    example, stats = compute_example(recording_lib.load_recording(pathlib.Path(path)), params)
+    _save_example(pathlib.Path(entry), example, stats)
+  return entry
+
+
+def _load_cached(entry: str) -> dict[str, Any]:
+  return _load_example(pathlib.Path(entry))[0]
+
+
+def _compute_with_beam(todo: list[pathlib.Path], entries: Mapping[str, pathlib.Path],
+                       params: Mapping[str, Any], options: Any) -> None:
+  """Computes each recording of `todo` into its cache entry, one Beam element per recording."""
+  beam = _import_beam()
+  jobs = [(str(p), str(entries[p.name])) for p in todo]
+  with _quiet("apache_beam"), beam.Pipeline(options=options) as pipeline:
+    _ = (pipeline
+         | "Recordings" >> beam.Create(jobs)
+         | "Spread" >> beam.Reshuffle()  # one recording per bundle wherever the runner allows
+         | "Prepare" >> beam.Map(_compute_into_cache, params=dict(params)))
+  missing = [p.name for p in todo if not entries[p.name].exists()]
+  if missing:
+    raise RecordingError(todo[0].parent, f"the Beam pipeline left no example for {', '.join(missing)}")
+
+
+# --------------------------------------------------------------------------------------------------
 # The whole dataset.
 
 
@@ -270,7 +385,8 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
             tvl1_params: Mapping[str, Any] | None = None,
             tip_angle_params: Mapping[str, Any] | None = None,
             shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
-            force: bool = False, progress: bool = True, skip_bad: bool = False) -> pathlib.Path:
+            force: bool = False, progress: bool = True, skip_bad: bool = False,
+            beam: str | None = None) -> pathlib.Path:
   """Builds (or finds) the prepared dataset of the recordings in raw_dir.
 
   Args:
@@ -290,6 +406,10 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     progress: tqdm bars over recordings and flow frames.
     skip_bad: leave out, and list on stderr, folders under raw_dir that are not valid recordings
       (default: stop at the first, so the dataset never shrinks without a word).
+    beam: None computes the recordings one after another in this process; a string runs that work,
+      and the dataset's writing, as an Apache Beam pipeline with these options (`beam_options`:
+      comma-separated KEY=VALUE, "" for the defaults: the DirectRunner, one worker process per core).
+      The raw and output folders must be reachable at the same paths from every worker.
 
   Returns:
     out_dir as a Path; read it with cforce.data.dataset.read_all(out_dir).
@@ -297,8 +417,9 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
   Raises:
     RecordingError: the first invalid recording or non-recording folder (all are validated before any
       is processed); with `skip_bad` those are left out, each named on stderr, instead.
-    ConfigError: an unknown or invalid parameter.
+    ConfigError: an unknown or invalid parameter or Beam option, or `beam` without Apache Beam.
   """
+  options = None if beam is None else beam_options(beam)
   params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                        flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,
                        tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
@@ -307,11 +428,11 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
   # Beside the dataset, not in it: --force deletes and rebuilds the dataset's folder.
   with lock.exclusive(out.absolute().parent / f".{out.name}{lock.LOCK_NAME}", "dataset"):
     return _build(pathlib.Path(raw_dir).resolve(), out, params, keep_cache=keep_cache, force=force,
-                  progress=progress, skip_bad=skip_bad)
+                  progress=progress, skip_bad=skip_bad, beam_options=options)
 
 
 def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, Any], *, keep_cache: bool,
-           force: bool, progress: bool, skip_bad: bool) -> pathlib.Path:
+           force: bool, progress: bool, skip_bad: bool, beam_options: Any) -> pathlib.Path:
   """The body of `prepare` (parameters from `make_params`), run under the dataset's lock."""
   rec_dirs = recording_lib.list_recordings(raw_dir, skip_bad=skip_bad)
   if skip_bad:  # leave out the recordings that do not validate, and say which and why
@@ -343,20 +464,14 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
   for p in todo:
     recording_lib.load_recording(p)
 
-  bar = tqdm.tqdm(total=len(rec_dirs), desc="prepare", unit="rec", disable=not progress)
-  bar.update(len(rec_dirs) - len(todo))
-  with bar:
-    for p in todo:
-      rec = recording_lib.load_recording(p)
-      bar.set_postfix_str(p.name)
-      with tqdm.tqdm(total=max(rec.num_frames - 1, 0), desc=f"flow {p.name}", unit="frame",
-                     leave=False, disable=not progress) as frame_bar:
-        example, stats = compute_example(rec, params, frame_bar if progress else None)
-      for stale in cache.glob("*.npz"):
-        if stale.name.rsplit("-", 1)[0] == p.name:  # this recording's entries for other parameters
-          stale.unlink()
-      _save_example(entries[p.name], example, stats)
-      bar.update(1)
+  if beam_options is None:
+    _compute_locally(todo, entries, params, progress=progress, done=len(rec_dirs) - len(todo))
+  elif todo:
+    _compute_with_beam(todo, entries, params, beam_options)
+  for p in todo:
+    for stale in cache.glob(f"{p.name}-*.npz"):
+      if stale.name.rsplit("-", 1)[0] == p.name and stale != entries[p.name]:  # other parameters
+        stale.unlink()
 
   lengths, angle_missing = {}, {}
   for p in rec_dirs:
@@ -380,8 +495,12 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
     for p in rec_dirs:
       yield _load_example(entries[p.name])[0]
 
+  if beam_options is not None:
+    beam = _import_beam()
+    examples = ("CachedExamples" >> beam.Create([str(entries[p.name]) for p in rec_dirs])
+                | "Spread" >> beam.Reshuffle() | "Load" >> beam.Map(_load_cached))
   dataset.write(out_dir, image_size=params["image_size"], metadata=metadata, examples=examples,
-                progress=progress)
+                progress=progress, beam_options=beam_options)
   if not keep_cache:
     shutil.rmtree(cache, ignore_errors=True)
   return out_dir
@@ -427,7 +546,14 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--drop-cache", action="store_true",
                       help="delete the per-recording cache after a successful build")
   parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+  parser.add_argument("--beam", action="store_true",
+                      help="run the work as an Apache Beam pipeline (default: DirectRunner, one "
+                           "worker process per core)")
+  parser.add_argument("--beam-options", metavar="KEY=VALUE,...",
+                      help="Beam pipeline options, comma-separated, e.g. direct_num_workers=2 or "
+                           "runner=FlinkRunner,flink_master=HOST:8081 (implies --beam)")
   args = parser.parse_args(argv)
+  beam = args.beam_options if args.beam_options is not None else ("" if args.beam else None)
   start = time.perf_counter()
   out = prepare(args.raw, args.out, image_size=args.image_size, flow_stack=args.flow_stack,
                 flow_bound=args.flow_bound, flow_scale=args.flow_scale, seed=args.seed,
@@ -435,7 +561,8 @@ def main(argv: list[str] | None = None) -> int:
                 tvl1_params=_key_values(args.tvl1, "--tvl1"),
                 tip_angle_params=_key_values(args.tip_angle, "--tip-angle"),
                 shape_params=_key_values(args.shape, "--shape"), keep_cache=not args.drop_cache,
-                force=args.force, progress=not args.no_progress, skip_bad=args.skip_bad)
+                force=args.force, progress=not args.no_progress, skip_bad=args.skip_bad,
+                beam=beam)
   info = dataset.dataset_info(out)
   print(f"dataset {dataset.version_dir(out)}: {info['num_sequences']} sequences, "
         f"{info['num_frames']} frames, S={info['image_size']} "

@@ -290,3 +290,38 @@ def test_flow_is_in_px_of_the_crop_at_any_flow_scale(raw, monkeypatch, flow_scal
   inside = example["flow"][1:, 6:-6, 2:-2]  # rows 4..28 of the 32 px window hold the frame
   np.testing.assert_array_equal(inside, np.broadcast_to(np.asarray(flow_encoding.encode(want, BOUND)),
                                                         inside.shape))
+
+
+def test_beam_pipeline_writes_the_same_dataset(raw, prepared, monkeypatch, tmp_path):
+  """On Beam's DirectRunner with two worker processes: the work runs outside this process, and the
+  dataset holds the same examples and metadata (identity digest included) as the local build."""
+  pytest.importorskip("apache_beam")
+  calls = _count_compute(monkeypatch)  # sees only work done in this process
+  out = prep.prepare(raw, tmp_path / "ds", beam="direct_num_workers=2", **OPTS)
+  assert calls == []
+  want, got = dataset.read_all(prepared), dataset.read_all(out)
+  assert [g["name"] for g in got] == [w["name"] for w in want]
+  for w, g in zip(want, got):
+    assert w.keys() == g.keys()
+    for k in w:
+      np.testing.assert_array_equal(g[k], w[k], err_msg=k)
+      assert np.asarray(g[k]).dtype == np.asarray(w[k]).dtype, k
+  assert dataset.dataset_info(out) == dataset.dataset_info(prepared)
+  splits = [tfds.builder_from_directory(os.fspath(dataset.version_dir(d))).info.splits["train"]
+            for d in (prepared, out)]
+  assert splits[0].num_examples == splits[1].num_examples == 2
+  # Up to date: a rerun, with or without Beam, leaves it alone.
+  record = next(dataset.version_dir(out).glob("*.array_record-*"))
+  before = record.stat().st_mtime_ns
+  prep.prepare(raw, out, beam="", **OPTS)
+  prep.prepare(raw, out, **OPTS)
+  assert calls == [] and record.stat().st_mtime_ns == before
+
+
+def test_unknown_beam_option_is_one_line(raw, tmp_path, capsys):
+  pytest.importorskip("apache_beam")
+  rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"),
+                            "--beam-options", "direct_num_wrkers=2", "--no-progress"])
+  err = capsys.readouterr().err.strip().splitlines()
+  assert rc == 2 and len(err) == 1 and "direct_num_wrkers" in err[0], err
+  assert not (tmp_path / "ds").exists()

@@ -25,12 +25,16 @@ Example keys (T frames, S = image_size):
 Writing goes through `tfds.core.GeneratorBasedBuilder.download_and_prepare`, which in TFDS 4.9.10 needs
 no TensorFlow for these features: `Tensor` features serialise through TFDS's own numpy example
 serializer and array_record writer (checked with TensorFlow absent; see tests/test_dataset.py).
+The examples come either from a Python generator, written by this process, or from an Apache Beam
+`PTransform`, which TFDS's Beam writer shuffles and shards on whatever runner the pipeline options
+name; both give the same examples under the same keys (the sequence names).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import pathlib
 import shutil
@@ -80,13 +84,15 @@ class CforceDataset(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   code_path = None
 
   def __init__(self, *, data_dir: str | os.PathLike, image_size: int, metadata: dict[str, Any],
-               examples: Callable[[], Iterable[dict[str, Any]]]):
+               examples: Callable[[], Iterable[dict[str, Any]]] | Any):
     """
     Args:
       data_dir: the TFDS data_dir the dataset is written under (``<data_dir>/cforce/1.0.0``).
       image_size: S of the shape and flow images.
       metadata: JSON-serialisable dataset-level metadata, stored in metadata.json.
-      examples: called once at write time; yields example dicts with the keys of `features`.
+      examples: either a zero-argument callable, called once at write time, yielding example dicts
+        with the keys of `features`; or an Apache Beam PTransform applied to the pipeline's start
+        that produces those dicts (then `download_and_prepare` needs Beam options or a runner).
     """
     self._image_size = int(image_size)
     self._metadata = dict(metadata)
@@ -104,11 +110,19 @@ class CforceDataset(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download: examples come from cforce.prepare
-    return {SPLIT: self._generate_examples()}
+    if callable(self._examples):
+      return {SPLIT: self._generate_examples()}
+    import apache_beam as beam  # only the Beam path needs it (the `beam` extra)
+    return {SPLIT: self._examples | "Key" >> beam.Map(_keyed)}
 
   def _generate_examples(self) -> Iterator[tuple[str, dict[str, Any]]]:
     for example in self._examples():
       yield str(example["name"]), example
+
+
+def _keyed(example: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+  """TFDS keys each example; the sequence name is unique and fixes the shuffled order."""
+  return str(example["name"]), example
 
 
 def version_dir(data_dir: str | os.PathLike) -> pathlib.Path:
@@ -126,7 +140,8 @@ def is_complete(data_dir: str | os.PathLike) -> bool:
 
 
 def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, Any],
-          examples: Callable[[], Iterable[dict[str, Any]]], progress: bool = True) -> pathlib.Path:
+          examples: Callable[[], Iterable[dict[str, Any]]] | Any, progress: bool = True,
+          beam_options: Any = None) -> pathlib.Path:
   """Writes the dataset under data_dir atomically, replacing any dataset already there.
 
   The dataset is built in a hidden sibling folder ``<data_dir>/.incomplete-*`` and renamed to
@@ -137,8 +152,11 @@ def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, A
     data_dir: TFDS data_dir.
     image_size: S.
     metadata: dataset-level metadata (JSON-serialisable).
-    examples: zero-argument callable yielding example dicts (see module docstring).
+    examples: zero-argument callable yielding example dicts (see module docstring), or, with
+      `beam_options`, a Beam PTransform producing them.
     progress: show TFDS's write/shuffle progress bars.
+    beam_options: `apache_beam.options.pipeline_options.PipelineOptions` of the pipeline that TFDS
+      writes the examples with (runner, workers, ...); None writes them in this process.
 
   Returns:
     data_dir as a Path.
@@ -151,11 +169,19 @@ def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, A
                             examples=examples)
     # TFDS prints "Downloading and preparing dataset ..." to stdout; nothing is downloaded here.
     tfds.display_progress_bar(progress)
+    # Beam's runner logs its internals at WARNING; its errors still show.
+    beam_log = logging.getLogger("apache_beam")
+    beam_level = beam_log.level
+    if beam_options is not None:
+      beam_log.setLevel(logging.ERROR)
     try:
       with contextlib.redirect_stdout(io.StringIO()):
-        builder.download_and_prepare(download_dir=tmp / "downloads")
+        builder.download_and_prepare(
+            download_dir=tmp / "downloads",
+            download_config=tfds.download.DownloadConfig(beam_options=beam_options))
     finally:
       tfds.display_progress_bar(True)
+      beam_log.setLevel(beam_level)
     built = tmp / NAME / VERSION
     final = data_dir / NAME / VERSION
     final.parent.mkdir(parents=True, exist_ok=True)
