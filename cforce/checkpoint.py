@@ -9,10 +9,16 @@ A state is any pytree of arrays (the trainer's is {'params', 'opt_state', 'step'
 `ocp.args.StandardSave` and restored with `ocp.args.StandardRestore` against a template of the same
 structure. Restoring into a template whose parameter tree differs (another network, other sizes) raises
 `CheckpointError` naming the first differing parameter.
+
+Every step folder gets `cforce_digest.json` once Orbax has committed it: the size and BLAKE2b digest
+of each of its files. Restoring checks them first, so a file truncated or changed since (which Orbax
+may read without an error) counts as damage, like a file that is missing. Steps written before the
+digest existed are read unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pathlib
@@ -28,6 +34,7 @@ from cforce.errors import CheckpointError, ConfigError
 from cforce.io import atomic_write_text
 
 CONFIG_FILE = 'config.json'
+DIGEST_FILE = 'cforce_digest.json'
 
 
 def save_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict) -> pathlib.Path:
@@ -96,6 +103,41 @@ class _Damaged(Exception):
     self.reason = f'{type(error).__name__}: {lines[0][:160]}' if lines else type(error).__name__
 
 
+def _file_digests(step_dir: pathlib.Path) -> dict[str, list]:
+  """{relative path: [size in bytes, BLAKE2b hex]} of every file under a step folder but the digest."""
+  out = {}
+  for f in sorted(step_dir.rglob('*')):
+    if f.is_file() and f.name != DIGEST_FILE:
+      h = hashlib.blake2b(digest_size=16)
+      with open(f, 'rb') as fh:
+        for block in iter(lambda: fh.read(1 << 20), b''):
+          h.update(block)
+      out[str(f.relative_to(step_dir))] = [f.stat().st_size, h.hexdigest()]
+  return out
+
+
+def _write_digest(step_dir: pathlib.Path) -> None:
+  atomic_write_text(step_dir / DIGEST_FILE, json.dumps(_file_digests(step_dir), indent=0) + '\n')
+
+
+def _check_digest(step_dir: pathlib.Path, where: str) -> None:
+  """Raises _Damaged when a file of the step differs from (or is missing against) its digest."""
+  try:
+    want = json.loads((step_dir / DIGEST_FILE).read_text())
+  except FileNotFoundError:
+    return  # written before digests, or killed between Orbax's commit and the digest
+  except (OSError, ValueError) as e:
+    raise _Damaged(where, ValueError(f'{DIGEST_FILE} unreadable ({e})')) from None
+  have = _file_digests(step_dir)
+  for rel, (size, digest) in want.items():
+    if rel not in have:
+      raise _Damaged(where, FileNotFoundError(f'{rel} is missing'))
+    if have[rel][0] != size:
+      raise _Damaged(where, ValueError(f'{rel} has {have[rel][0]} bytes, {size} when written'))
+    if have[rel][1] != digest:
+      raise _Damaged(where, ValueError(f'{rel} differs from its digest (changed since written)'))
+
+
 def _move_aside(step_dir: pathlib.Path) -> None:
   """Renames a damaged step folder out of Orbax's sight (kept for inspection, not deleted)."""
   target = step_dir.with_name(f'{step_dir.name}.damaged')
@@ -145,6 +187,10 @@ class Checkpoints:
       self._best.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
     self._latest.wait_until_finished()
     self._best.wait_until_finished()
+    if jax.process_index() == 0:  # the step folders are shared by every process of a run
+      for mgr, wanted in ((self._latest, True), (self._best, is_best)):
+        if wanted:
+          _write_digest(pathlib.Path(mgr.directory) / str(step))
 
   def _manager_for(self, which: str | int) -> tuple[ocp.CheckpointManager, int]:
     if which == 'latest':
@@ -171,6 +217,7 @@ class Checkpoints:
     """One checkpoint, checked against `template`'s params first (None: as saved). Raises
     CheckpointError for another model's checkpoint and _Damaged for one that cannot be read."""
     where = f'{mgr.directory}/{step}'
+    _check_digest(pathlib.Path(where), where)
     try:
       saved = mgr.item_metadata(step)
     except Exception as e:  # pylint: disable=broad-except  (Orbax raises many kinds on damaged files)
@@ -207,7 +254,8 @@ class Checkpoints:
       for d in damaged:
         print(f'cforce: WARNING: checkpoint {d.where} is damaged ({d.reason}); moved aside, using step {s}',
               file=sys.stderr)
-        _move_aside(pathlib.Path(d.where))
+        if jax.process_index() == 0:  # one rename; the other processes of a run see its result
+          _move_aside(pathlib.Path(d.where))
       if damaged:
         mgr.reload()
       return state, s

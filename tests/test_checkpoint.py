@@ -60,3 +60,27 @@ def test_another_model_is_not_mistaken_for_damage(tmp_path):
     ckpts.restore(other, 'latest')
   ckpts.close()
   assert not list((pathlib.Path(tmp_path) / 'checkpoints' / 'latest').glob('*.damaged'))
+
+
+def test_a_file_cut_or_changed_after_writing_is_damage(tmp_path, capsys):
+  """Orbax may read a shortened data file without an error; the step's digest catches it."""
+  root = _saved(tmp_path)
+  step3 = root / 'latest' / '3'
+  assert (step3 / checkpoint.DIGEST_FILE).is_file() and (root / 'best' / '3' / checkpoint.DIGEST_FILE).is_file()
+  data = max((f for f in step3.rglob('*') if f.is_file() and f.name != checkpoint.DIGEST_FILE),
+             key=lambda f: f.stat().st_size)
+  data.write_bytes(data.read_bytes()[:-1])
+  ckpts = checkpoint.Checkpoints(tmp_path, keep=3)
+  state, step = ckpts.restore(_state(0), 'latest')
+  assert step == 2 and np.all(np.asarray(state['params']['w']) == 2)
+  err = capsys.readouterr().err
+  assert 'latest/3 is damaged' in err and data.name in err and 'bytes' in err
+  # Same size, other bytes: also caught.
+  step2 = root / 'latest' / '2'
+  data = next(f for f in sorted(step2.rglob('*')) if f.is_file() and f.name == data.name)
+  raw = bytearray(data.read_bytes())
+  raw[-1] ^= 0xFF
+  data.write_bytes(bytes(raw))
+  state, step = ckpts.restore(_state(0), 'latest')
+  assert step == 1 and 'differs from its digest' in capsys.readouterr().err
+  ckpts.close()
