@@ -491,10 +491,11 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
       "identity": identity_digest,
   }
 
-  def examples() -> Iterator[dict[str, Any]]:
+  def cached_examples() -> Iterator[dict[str, Any]]:
     for p in rec_dirs:
       yield _load_example(entries[p.name])[0]
 
+  examples = cached_examples
   if beam_options is not None:
     beam = _import_beam()
     examples = ("CachedExamples" >> beam.Create([str(entries[p.name]) for p in rec_dirs])
