@@ -43,8 +43,8 @@ def os_error_line(e: OSError) -> str:
 
 def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
   """Wraps a CLI entry point: CforceError becomes one line on stderr and exit code 2; a failed file
-  operation (a read-only or full disk, a file where a folder should be) one line and exit code 1; a
-  closed stdout (`... | head`) ends the command quietly."""
+  operation (a read-only or full disk, a file where a folder should be) one line naming the path and
+  exit code 2 as well; a closed stdout (`... | head`) ends the command quietly."""
 
   @functools.wraps(fn)
   def wrapper(*args, **kwargs) -> int:
@@ -61,7 +61,7 @@ def cli_main(fn: Callable[..., int | None]) -> Callable[..., int]:
       return 141
     except OSError as e:
       print(f"cforce: error: {os_error_line(e)}", file=sys.stderr)
-      return 1
+      return 2
     except KeyboardInterrupt:
       print("cforce: interrupted", file=sys.stderr)
       return 130
