@@ -425,6 +425,8 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
                        tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
                        shape_params=shape_params)
   out = pathlib.Path(out_dir)
+  if out.exists() and not out.is_dir():
+    raise ConfigError(f"{out}: is a file, not a dataset folder")
   # Beside the dataset, not in it: --force deletes and rebuilds the dataset's folder.
   with lock.exclusive(out.absolute().parent / f".{out.name}{lock.LOCK_NAME}", "dataset"):
     return _build(pathlib.Path(raw_dir).resolve(), out, params, keep_cache=keep_cache, force=force,

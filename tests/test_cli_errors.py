@@ -38,6 +38,9 @@ def test_a_workdir_that_is_a_file_is_one_line(tmp_path):
                          str(afile), f'--config.data.dir={tmp_path / "d"}']), 2)
   assert f'{afile}: is a file, not a run directory' in line
   assert afile.read_text() == 'notes\n'
+  line = _one_line(_run(['cforce.prepare', '--raw', str(tmp_path), '--out', str(afile)]), 2)
+  assert f'{afile}: is a file, not a dataset folder' in line
+  assert afile.read_text() == 'notes\n'
 
 
 def test_a_closed_pipe_ends_a_listing_quietly(tmp_path):
