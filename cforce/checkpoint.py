@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import pathlib
 import sys
@@ -30,7 +31,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from cforce.errors import CheckpointError, ConfigError
+from cforce.errors import CheckpointError, ConfigError, os_error_of, quiet_loggers
 from cforce.io import atomic_write_text
 
 CONFIG_FILE = 'config.json'
@@ -182,11 +183,25 @@ class Checkpoints:
     for mgr, wanted in ((self._latest, True), (self._best, is_best)):
       if wanted and step in mgr.all_steps():
         mgr.delete(step)
-    self._latest.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
-    if is_best:
-      self._best.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
-    self._latest.wait_until_finished()
-    self._best.wait_until_finished()
+    where = str(self.latest_dir.parent / f'*/{step}')
+    try:
+      # Orbax logs a failed write from each of its threads; the error below is the one line kept.
+      with quiet_loggers('absl', 'asyncio'):
+        self._latest.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
+        if is_best:
+          self._best.save(step, args=ocp.args.StandardSave(state), metrics=metrics, force=True)
+        self._latest.wait_until_finished()
+        self._best.wait_until_finished()
+    except (OSError, ValueError) as e:
+      # A full disk, say: reported as an OSError without a file, or as TensorStore's status error.
+      os_error = (e if e.filename else OSError(e.errno, e.strerror or str(e), where)) \
+          if isinstance(e, OSError) else os_error_of(e, where)
+      if os_error is None:
+        raise
+      # Orbax's other threads go on failing and logging while the command exits on this one line.
+      for name in ('absl', 'asyncio'):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+      raise os_error from e
     if jax.process_index() == 0:  # the step folders are shared by every process of a run
       for mgr, wanted in ((self._latest, True), (self._best, is_best)):
         if wanted:

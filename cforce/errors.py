@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
+import os
+import re
 import sys
-from typing import Callable
+from typing import Callable, Iterator
 
 
 class CforceError(Exception):
@@ -32,6 +36,38 @@ class ConfigError(CforceError):
 
 class CheckpointError(CforceError):
   """A checkpoint that is missing or belongs to another model."""
+
+
+@contextlib.contextmanager
+def quiet_loggers(*names: str) -> Iterator[None]:
+  """Raises these loggers to CRITICAL for the duration: libraries that log their internals (Beam's
+  runner, Orbax's background threads) around a failure that cforce reports in one line itself."""
+  loggers = [logging.getLogger(n) for n in names]
+  levels = [lg.level for lg in loggers]
+  for lg in loggers:
+    lg.setLevel(logging.CRITICAL)
+  try:
+    yield
+  finally:
+    for lg, level in zip(loggers, levels):
+      lg.setLevel(level)
+
+
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
+_LOCAL_FILE = re.compile(r'(?:local file|Failed writing:) "([^"]+)"')
+
+
+def os_error_of(e: BaseException, where: str) -> OSError | None:
+  """The OSError inside a TensorStore status error (Orbax raises those as ValueError, e.g.
+  "RESOURCE_EXHAUSTED: ... No space left on device [os_error_code='28']"), naming the file it gives
+  or `where`; None when `e` carries no OS error code."""
+  text = str(e)
+  code = _OS_ERROR_CODE.search(text)
+  if not code:
+    return None
+  path = _LOCAL_FILE.findall(text)
+  errno_ = int(code.group(1))
+  return OSError(errno_, os.strerror(errno_), path[-1] if path else where)
 
 
 def os_error_line(e: OSError) -> str:

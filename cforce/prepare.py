@@ -37,7 +37,6 @@ import contextlib
 import hashlib
 import inspect
 import json
-import logging
 import os
 import pathlib
 import shutil
@@ -56,7 +55,7 @@ import cforce
 from cforce import lock
 from cforce.data import dataset
 from cforce.data import recording as recording_lib
-from cforce.errors import ConfigError, RecordingError, cli_main
+from cforce.errors import ConfigError, RecordingError, cli_main, quiet_loggers
 from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
 from cforce.preprocess import frames as frames_lib
 
@@ -291,23 +290,9 @@ DEFAULT_BEAM_OPTIONS = {"runner": "DirectRunner", "direct_running_mode": "multi_
                         "direct_num_workers": "0", "default_sdk_harness_log_level": "ERROR"}
 
 
-@contextlib.contextmanager
-def _quiet(*names: str) -> Iterator[None]:
-  """Raises these loggers to ERROR for the duration (Beam's warnings about its own internals)."""
-  loggers = [logging.getLogger(n) for n in names]
-  levels = [lg.level for lg in loggers]
-  for lg in loggers:
-    lg.setLevel(logging.ERROR)
-  try:
-    yield
-  finally:
-    for lg, level in zip(loggers, levels):
-      lg.setLevel(level)
-
-
 def _import_beam():
   try:
-    with _quiet(""):  # Beam warns at import about Google Cloud clients a local pipeline never uses
+    with quiet_loggers(""):  # Beam warns at import about Google Cloud clients a local pipeline never uses
       import apache_beam as beam
   except ImportError as e:
     raise ConfigError("--beam needs Apache Beam, which is not installed: "
@@ -337,7 +322,7 @@ def beam_options(spec: str) -> Any:
   merged = {**DEFAULT_BEAM_OPTIONS, **given}
   flags = [f"--{k}" if v is None else f"--{k}={v}" for k, v in merged.items()]
   options = beam.options.pipeline_options.PipelineOptions(flags)
-  with _quiet("apache_beam"):  # it would warn of the unknown ones before the error below names them
+  with quiet_loggers("apache_beam"):  # it would warn of the unknown ones before the error below names them
     known = options.get_all_options(retain_unknown_options=False)
     everything = options.get_all_options(retain_unknown_options=True)
   unknown = sorted(k for k in everything if k not in known)
@@ -364,7 +349,7 @@ def _compute_with_beam(todo: list[pathlib.Path], entries: Mapping[str, pathlib.P
   """Computes each recording of `todo` into its cache entry, one Beam element per recording."""
   beam = _import_beam()
   jobs = [(str(p), str(entries[p.name])) for p in todo]
-  with _quiet("apache_beam"), beam.Pipeline(options=options) as pipeline:
+  with quiet_loggers("apache_beam"), beam.Pipeline(options=options) as pipeline:
     _ = (pipeline
          | "Recordings" >> beam.Create(jobs)
          | "Spread" >> beam.Reshuffle()  # one recording per bundle wherever the runner allows

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import logging
 import os
 import pathlib
 import shutil
@@ -44,7 +43,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 import tensorflow_datasets as tfds
 
-from cforce.errors import ConfigError
+from cforce.errors import ConfigError, quiet_loggers
 
 NAME = "cforce"
 VERSION = "1.0.0"
@@ -169,19 +168,15 @@ def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, A
                             examples=examples)
     # TFDS prints "Downloading and preparing dataset ..." to stdout; nothing is downloaded here.
     tfds.display_progress_bar(progress)
-    # Beam's runner logs its internals at WARNING; its errors still show.
-    beam_log = logging.getLogger("apache_beam")
-    beam_level = beam_log.level
-    if beam_options is not None:
-      beam_log.setLevel(logging.ERROR)
+    # Beam's runner logs its internals at WARNING; its failures still raise.
+    quiet = quiet_loggers("apache_beam") if beam_options is not None else contextlib.nullcontext()
     try:
-      with contextlib.redirect_stdout(io.StringIO()):
+      with contextlib.redirect_stdout(io.StringIO()), quiet:
         builder.download_and_prepare(
             download_dir=tmp / "downloads",
             download_config=tfds.download.DownloadConfig(beam_options=beam_options))
     finally:
       tfds.display_progress_bar(True)
-      beam_log.setLevel(beam_level)
     built = tmp / NAME / VERSION
     final = data_dir / NAME / VERSION
     final.parent.mkdir(parents=True, exist_ok=True)
