@@ -15,7 +15,8 @@ at read time).
 Speed: TV-L1 dominates. `flow_scale` < 1 computes it on frames resized by that factor (antialiased
 bilinear) and is the one knob that trades accuracy for time; the default 1.0 is the paper's full
 resolution. Every stage is jit-compiled once per frame size and runs frame by frame (TV-L1 per frame
-pair), dispatched asynchronously.
+pair), dispatched asynchronously; the flow runs in a second thread beside ViBe, the shape images and
+the tip angles. tools/profile_prepare.py times each stage.
 
 Beam: with `beam` (`--beam`, pipeline options passed through `--beam-options`) the per-recording work
 runs as an Apache Beam pipeline, one element per recording, and TFDS's Beam writer shards the
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import concurrent.futures
 import contextlib
 import hashlib
 import inspect
@@ -177,31 +179,13 @@ def _shape_images(frames: np.ndarray, masks: np.ndarray, size: int,
   return np.stack([np.asarray(i) for i in images]), box
 
 
-def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
-                    progress: tqdm.tqdm | None = None) -> tuple[dict[str, Any], dict[str, int]]:
-  """The prepared example of one recording (keys and dtypes of cforce.data.dataset).
-
-  Args:
-    rec: a loaded recording.
-    params: from `make_params`.
-    progress: optional bar advanced by one per frame pair of flow.
-
-  Returns:
-    (example, stats): example with shape (T,S,S,3) uint8, flow (T,S,S,2) uint8, angle (T,) float32
-    deg, force (T,2) float32 N, frame_times (T,) float32 s, length, amplitude_mm, frequency_hz,
-    tissue_angle_deg, name; stats {'angle_missing': frames without a detected tip electrode}.
-  """
+def _flow_codes(frames: np.ndarray, box: shape.Box, params: Mapping[str, Any],
+                progress: tqdm.tqdm | None) -> np.ndarray:
+  """(T, S, S, 2) uint8 flow codes: TV-L1 from gray frame t-1 to t (zero motion at t = 0), at
+  `flow_scale`, over the shape image's crop window `box` (see `compute_example`)."""
   s = params["image_size"]
-  frames = rec.frames
   num_t, height, width = frames.shape[:3]
-  key = jax.random.fold_in(jax.random.key(params["seed"]), zlib.crc32(rec.name.encode()))
-
-  masks = _vibe_masks(key, frames, rec.background, params["vibe"])
-  shape_images, box = _shape_images(frames, masks, s, params["shape"])
-  angles, angle_missing = _tip_angles(frames, rec.meta, params["tip_angle"])
-
-  # Flow from t-1 to t on gray frames, optionally at reduced resolution; the crop window of the shape
-  # image in full-resolution px maps to the flow grid by the same factors.
+  # The crop window of the shape image in full-resolution px maps to the flow grid by the same factors.
   fh, fw = frames_lib.flow_grid(height, width, params["flow_scale"])
   flow_box = frames_lib.flow_window(box, height, width, (fh, fw))
   # The flow window is resampled like the shape image (shape.shape_images' method and antialias).
@@ -218,9 +202,41 @@ def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
     if progress is not None:
       codes[-1].block_until_ready()
       progress.update(1)
+  return np.stack([np.asarray(c) for c in codes])
+
+
+def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
+                    progress: tqdm.tqdm | None = None) -> tuple[dict[str, Any], dict[str, int]]:
+  """The prepared example of one recording (keys and dtypes of cforce.data.dataset).
+
+  The flow (TV-L1: most of the time) runs in a second thread beside ViBe, the shape images and the
+  tip angles: alone, their XLA programs (small, or serial while loops) leave a second core idle.
+
+  Args:
+    rec: a loaded recording.
+    params: from `make_params`.
+    progress: optional bar advanced by one per frame pair of flow.
+
+  Returns:
+    (example, stats): example with shape (T,S,S,3) uint8, flow (T,S,S,2) uint8, angle (T,) float32
+    deg, force (T,2) float32 N, frame_times (T,) float32 s, length, amplitude_mm, frequency_hz,
+    tissue_angle_deg, name; stats {'angle_missing': frames without a detected tip electrode}.
+  """
+  s = params["image_size"]
+  frames = rec.frames
+  num_t = frames.shape[0]
+  key = jax.random.fold_in(jax.random.key(params["seed"]), zlib.crc32(rec.name.encode()))
+  box = shape.crop_box(frames.shape[1:3], params["shape"].get("crop", "full"), params["shape"].get("roi"))
+
+  with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+    flow = pool.submit(_flow_codes, frames, box, params, progress)
+    masks = _vibe_masks(key, frames, rec.background, params["vibe"])
+    shape_images, _ = _shape_images(frames, masks, s, params["shape"])
+    angles, angle_missing = _tip_angles(frames, rec.meta, params["tip_angle"])
+    codes = flow.result()
   example = {
       "shape": np.asarray(shape_images, np.uint8),
-      "flow": np.stack([np.asarray(c) for c in codes]),
+      "flow": codes,
       "angle": np.asarray(angles, np.float32),
       "force": np.asarray(rec.force, np.float32),
       "frame_times": np.asarray(rec.frame_times, np.float32),

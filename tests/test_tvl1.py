@@ -125,6 +125,25 @@ def test_warp_matches_opencv_remap_inside_the_frame():
   assert np.all(ours[far] == 0)
 
 
+@pytest.mark.parametrize('num_far', [0, 3, 600])
+def test_warp_paths_give_the_same_bits(num_far):
+  # Small displacements take the select path; a few far pixels add gathered rows; many, whole-frame
+  # gathers. Each must equal gathering every tap.
+  h, w = SHAPE
+  assert h * w >= tvl1._NEAR_MIN_PIXELS and 3 <= tvl1._FIX_ROWS < h  # all three paths reachable
+  rng = np.random.default_rng(5)
+  img = texture(SHAPE, seed=6)
+  planes = tvl1._pad_for_warp(jnp.stack([img, 0.5 * img, -img]))
+  warp = jax.jit(tvl1._warp_bicubic)
+  gather = jax.jit(lambda p, u1, u2: tvl1._gather_warp(p[1], u1, u2, jnp.arange(float(h)), SHAPE))
+  for lo, hi in [(-1.5, 1.5), (-3.0, 0.9), (-0.9, 2.9)]:  # each start of the select path's run
+    u = rng.uniform(lo, hi, (2,) + SHAPE).astype(np.float32)
+    far = rng.integers(0, h * w, num_far)
+    u[0].reshape(-1)[far] = rng.uniform(-30, 30, num_far)
+    np.testing.assert_array_equal(np.asarray(warp(planes, u[0], u[1])),
+                                  np.asarray(gather(planes, u[0], u[1])))
+
+
 def test_rgb_to_gray_matches_opencv():
   rgb = np.random.default_rng(3).integers(0, 256, (7, 9, 3)).astype(np.float32)
   np.testing.assert_allclose(np.asarray(tvl1.rgb_to_gray(rgb)), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),

@@ -1,7 +1,9 @@
 """The per-frame steps of preprocessing, jit-compiled once per frame size: what `cforce.prepare` runs
 over a recording and `cforce.stream` runs on each live frame, so the two compute the same numbers.
 
-  vibe_init, vibe_step   ViBe background model (cforce.preprocess.vibe)
+  vibe_init, vibe_step   ViBe background model (cforce.preprocess.vibe); vibe_step consumes the
+                         state it is given (donated, so the 30 sample planes update in place:
+                         a copy of them is ~40 % of a step at 640x480); use the one it returns
   flow_gray              RGB frame -> gray at the flow's resolution
   flow_grid              (h, w) of the flow grid for a frame size and `flow_scale`
   flow_window            the shape image's crop window mapped onto the flow grid
@@ -18,7 +20,7 @@ import jax.numpy as jnp
 from cforce.preprocess import flow_encoding, tvl1, vibe
 
 vibe_init = jax.jit(vibe.init, static_argnames=("radius", "subsampling", "num_samples", "min_matches"))
-vibe_step = jax.jit(vibe.step)
+vibe_step = jax.jit(vibe.step, donate_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnames=("size",))

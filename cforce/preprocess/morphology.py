@@ -93,12 +93,68 @@ def closing(x: jax.Array, size: tuple[int, int], anchor: tuple[int, int] | None 
   return erode(dilate(x, size, anchor), size, anchor)
 
 
-def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 8) -> jax.Array:
+# Reconstruction runs on bit-packed masks: 32 pixels of a row per uint32 word, bit k of word j holding
+# column 32 j + k (bits past the last column are 0). A geodesic 3x3 dilation is then a dozen word
+# operations on (H, ceil(W / 32)) words instead of a pass over H x W bytes, and the loop, whose step
+# count is the components' geodesic diameter, runs ~10x faster at 640 x 480.
+
+_WORD = 32
+
+
+def pack_bits(x: jax.Array) -> jax.Array:
+  """(..., H, W) bool -> (..., H, ceil(W / 32)) uint32, row-wise, padding bits 0."""
+  w = x.shape[-1]
+  n = -(-w // _WORD)
+  x = jnp.pad(jnp.asarray(x, bool), [(0, 0)] * (x.ndim - 1) + [(0, n * _WORD - w)])
+  bits = x.reshape(x.shape[:-1] + (n, _WORD)).astype(jnp.uint32)
+  bits = bits << jnp.arange(_WORD, dtype=jnp.uint32)
+  return jnp.sum(bits, axis=-1, dtype=jnp.uint32)  # distinct bits: the sum is their OR
+
+
+def unpack_bits(p: jax.Array, width: int) -> jax.Array:
+  """Inverse of `pack_bits`: (..., H, n) uint32 -> (..., H, width) bool."""
+  bits = (p[..., None] >> jnp.arange(_WORD, dtype=jnp.uint32)) & jnp.uint32(1)
+  return bits.astype(bool).reshape(p.shape[:-1] + (-1,))[..., :width]
+
+
+def _shift_axis(p: jax.Array, axis: int, by: int) -> jax.Array:
+  """y[..., i, ...] = p[..., i - by, ...] along `axis`, zero-filled (by = +-1)."""
+  cfg = [(0, 0, 0)] * p.ndim
+  cfg[axis] = (by, -by, 0)
+  return jax.lax.pad(p, jnp.zeros((), p.dtype), cfg)
+
+
+def _dilate3_packed(p: jax.Array) -> jax.Array:
+  """3x3 dilation of a packed (..., H, n) mask, outside False (its padding bits may turn 1)."""
+  # Column c - 1 and c + 1 of the same word by bit shifts, across word edges by the neighbour word's
+  # end bit.
+  h = (p | (p << 1) | (_shift_axis(p, -1, 1) >> (_WORD - 1)) | (p >> 1)
+       | (_shift_axis(p, -1, -1) << (_WORD - 1)))
+  return h | _shift_axis(h, -2, 1) | _shift_axis(h, -2, -1)
+
+
+def _reconstruct_packed(marker: jax.Array, mask: jax.Array, steps_per_check: int) -> jax.Array:
+  """`reconstruct` of packed masks (marker a subset of mask)."""
+  def body(carry):
+    _, cur = carry
+    new = cur
+    for _ in range(steps_per_check):
+      new = _dilate3_packed(new) & mask  # & mask clears the padding bits again
+    return jnp.any(new != cur), new
+
+  # The work stays inside the loop, whose operands XLA materialises. One step per check is fastest
+  # (measured at 640 x 480): XLA fuses several steps into one pass that recomputes each step's
+  # shifted views for every consumer, which costs more than the checks it saves.
+  _, out = jax.lax.while_loop(lambda carry: carry[0], body, (jnp.bool_(True), marker))
+  return out
+
+
+def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 1) -> jax.Array:
   """Morphological reconstruction by dilation of `marker` under `mask`, 8-connected.
 
-  Repeats `marker = dilate3x3(marker) & mask` until nothing changes (a `lax.while_loop`); the result is
-  the union of the 8-connected components of `mask` that hold a marker pixel. `steps_per_check`
-  geodesic dilations run between two convergence tests to amortise the test.
+  Repeats `marker = dilate3x3(marker) & mask` until nothing changes (a `lax.while_loop` over
+  bit-packed masks); the result is the union of the 8-connected components of `mask` that hold a
+  marker pixel. `steps_per_check` geodesic dilations run between two convergence tests.
 
   Args:
     marker: (H, W) bool; only its pixels inside `mask` matter.
@@ -108,22 +164,9 @@ def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 8) ->
     (H, W) bool, a subset of `mask`.
   """
   mask = jnp.asarray(mask, bool)
-  marker = jnp.asarray(marker, bool) & mask
-
-  def grow(m):
-    for _ in range(steps_per_check):
-      m = dilate(m, (3, 3)) & mask
-    return m
-
-  # All the work happens inside the loop, whose operands XLA materialises; a first step outside it
-  # would let XLA fuse (and recompute) the producers of `mask` into every dilation step.
-  def body(carry):
-    _, cur = carry
-    new = grow(cur)
-    return jnp.any(new != cur), new
-
-  _, out = jax.lax.while_loop(lambda carry: carry[0], body, (jnp.bool_(True), marker))
-  return out
+  mask_p = pack_bits(mask)
+  marker_p = pack_bits(jnp.asarray(marker, bool)) & mask_p
+  return unpack_bits(_reconstruct_packed(marker_p, mask_p, steps_per_check), mask.shape[-1])
 
 
 def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
@@ -134,22 +177,25 @@ def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
   of labelling the whole image. Ties go to the component met first. All False if nothing is marked.
   """
   mask = jnp.asarray(mask, bool)
-  marker = jnp.asarray(marker, bool) & mask
-  h, w = mask.shape
+  mask_p = pack_bits(mask)
+  marker_p = pack_bits(jnp.asarray(marker, bool)) & mask_p
 
   def body(carry):
     remaining, best, best_area = carry
-    first = jnp.argmax(remaining.reshape(-1))
-    seed = (jnp.arange(h * w) == first).reshape(h, w)
-    component = reconstruct(seed, mask)
-    area = jnp.sum(component, dtype=jnp.int32)
+    # The first marker pixel in raster order: the lowest set bit of the first non-zero word.
+    flat = remaining.reshape(-1)
+    first = jnp.argmax(flat != 0)
+    word = flat[first]
+    seed = jnp.zeros_like(flat).at[first].set(word & (~word + jnp.uint32(1))).reshape(mask_p.shape)
+    component = _reconstruct_packed(seed, mask_p, 1)
+    area = jnp.sum(jax.lax.population_count(component), dtype=jnp.int32)
     better = area > best_area
     return (remaining & ~component, jnp.where(better, component, best),
             jnp.where(better, area, best_area))
 
-  _, best, _ = jax.lax.while_loop(lambda c: jnp.any(c[0]), body,
-                                  (marker, jnp.zeros_like(mask), jnp.int32(0)))
-  return best
+  _, best, _ = jax.lax.while_loop(lambda c: jnp.any(c[0] != 0), body,
+                                  (marker_p, jnp.zeros_like(mask_p), jnp.int32(0)))
+  return unpack_bits(best, mask.shape[-1])
 
 
 def border(shape: tuple[int, int]) -> jax.Array:
@@ -166,4 +212,6 @@ def clear_border(x: jax.Array) -> jax.Array:
   dilation from the border pixels of the mask.
   """
   x = jnp.asarray(x, bool)
-  return x & ~reconstruct(x & border(x.shape), x)
+  x_p = pack_bits(x)
+  touching = _reconstruct_packed(pack_bits(x & border(x.shape)), x_p, 1)
+  return unpack_bits(x_p & ~touching, x.shape[-1])

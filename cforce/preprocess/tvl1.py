@@ -26,8 +26,11 @@ Frames are gray, float in [0, 255] (OpenCV scales float input by 255, so it want
 Cost on CPU is set by memory passes, not arithmetic, so the layout is chosen for XLA's fusion: the
 dual variables live on pixel edges (no padding in the dual step), one primal-dual iteration is four
 fused passes, the warped planes are materialised once per warp, and the median is a pruned sorting
-network of compare-and-selects on shifted views. Pyramid shapes are static, derived from the frame
-shape, so `tvl1_flow` compiles once per frame size and parameter set.
+network of compare-and-selects on shifted views. On video the stopping test usually ends a warp
+after one or two iterations, so the warp and the median dominate: where the integer displacements
+are small the warp picks its taps from shifted planes instead of gathering them (`_warp_bicubic`),
+with the same bits. Pyramid shapes are static, derived from the frame shape, so `tvl1_flow`
+compiles once per frame size and parameter set.
 """
 
 from __future__ import annotations
@@ -100,40 +103,68 @@ def _cubic_weights(t: jax.Array) -> list[jax.Array]:
 
 
 _WARP_PAD = 4  # zero border wide enough that a clamped 4×4 window lies wholly in it
+# The select path: per axis, a run of _NEAR integer displacements floor(u) starting at one of
+# _NEAR_STARTS (chosen per warp). For these no window is clamped and the border holds every tap.
+_NEAR = 4
+_NEAR_STARTS = (-3, -2, -1)
+# Rows with a pixel outside that run (mostly none or a few) are redone by gathers, as one batch of
+# _FIX_ROWS rows; with more, the whole frame is gathered. (Batches of several sizes measured no
+# faster and cost ~0.7 s of compilation per size and level.)
+_FIX_ROWS = 16
+# Levels with fewer pixels gather every tap: there the select path saves nothing measurable and
+# costs its compilation.
+_NEAR_MIN_PIXELS = 10000
 
 
-def _pad_for_warp(planes: jax.Array) -> jax.Array:
-  """(C, H, W) -> (C, (H + 8) * (W + 8), 2): zero-bordered, flattened planes for `_warp_bicubic`.
+def _pad_for_warp(planes: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(C, H, W) -> the planes as `_warp_bicubic` reads them, built once per pyramid level.
 
-  Entry k holds pixels k and k + 1 of the flattened plane, so one gather fetches two taps of a
-  window row; on CPU that makes the warp ~1.4x faster than one gather per tap.
+  Returns padded (C, H + 8, W + 8), zero-bordered, for the select path, and pairs
+  (C, (H + 8) * (W + 8), 2), the same flattened with entry k holding pixels k and k + 1, for the
+  gather path: one gather fetches two taps of a window row, ~1.4x faster than one gather per tap.
   """
   c = planes.shape[0]
-  flat = jnp.pad(planes, ((0, 0), (_WARP_PAD, _WARP_PAD), (_WARP_PAD, _WARP_PAD))).reshape(c, -1)
-  return jnp.stack([flat, jnp.pad(flat[:, 1:], ((0, 0), (0, 1)))], axis=-1)
+  padded = jnp.pad(planes, ((0, 0), (_WARP_PAD, _WARP_PAD), (_WARP_PAD, _WARP_PAD)))
+  flat = padded.reshape(c, -1)
+  return padded, jnp.stack([flat, jnp.pad(flat[:, 1:], ((0, 0), (0, 1)))], axis=-1)
 
 
-def _warp_bicubic(pairs: jax.Array, u1: jax.Array, u2: jax.Array) -> jax.Array:
-  """Samples planes at (x + u1, y + u2) bicubically, 0 outside the frame.
+def _floors(u1: jax.Array, u2: jax.Array, ys: jax.Array):
+  """Sampling positions (x + u1, y + u2) of rows ys (R,) float32 and their floors, all (R, W)."""
+  mx = jnp.arange(u1.shape[-1], dtype=jnp.float32)[None, :] + u1
+  my = ys[:, None] + u2
+  return mx, my, jnp.floor(mx), jnp.floor(my)
+
+
+def _taps(u1: jax.Array, u2: jax.Array, ys: jax.Array):
+  """Window corners and Keys weights for the displacements u1, u2 (R, W) of rows ys (R,) float32.
+
+  Returns (x0, y0) (R, W) int32 floors of the sampling position (x + u1, y + u2), and wx, wy: 4
+  weight planes (R, W) each for the taps at offsets -1, 0, 1, 2.
+  """
+  mx, my, fx, fy = _floors(u1, u2, ys)
+  return (fx.astype(jnp.int32), fy.astype(jnp.int32), _cubic_weights(mx - fx), _cubic_weights(my - fy))
+
+
+def _gather_warp(pairs: jax.Array, u1, u2, ys, shape: tuple[int, int]) -> tuple[jax.Array, ...]:
+  """Bicubic samples by gathering every tap: any displacement.
 
   Args:
-    pairs: (C, (H + 8) * (W + 8), 2) planes from `_pad_for_warp`.
-    u1, u2: (H, W) displacement in x and y, px.
+    pairs: (C, (H + 8) * (W + 8), 2) planes from `_pad_for_warp`; shape = (H, W).
+    u1, u2: (R, W) displacements of the frame rows ys (R,) float32.
   Returns:
-    (C, H, W) float32.
+    C planes (R, W) float32.
   """
-  h, w = u1.shape
+  h, w = shape
   wp = w + 2 * _WARP_PAD
 
   def taps():
-    mx = jnp.arange(w, dtype=jnp.float32)[None, :] + u1
-    my = jnp.arange(h, dtype=jnp.float32)[:, None] + u2
-    x0, y0 = jnp.floor(mx), jnp.floor(my)
+    x0, y0, wx, wy = _taps(u1, u2, ys)
     # A window starting at x0 - 1 <= -4 or x0 - 1 >= W lies outside the frame: clamping it there
     # keeps it in the zero border, so no tap needs a mask.
-    x0i = jnp.clip(x0.astype(jnp.int32), -3, w + 1) + (_WARP_PAD - 1)
-    y0i = jnp.clip(y0.astype(jnp.int32), -3, h + 1) + (_WARP_PAD - 1)
-    return y0i * wp + x0i, jnp.stack(_cubic_weights(mx - x0)), jnp.stack(_cubic_weights(my - y0))
+    x0i = jnp.clip(x0, -3, w + 1) + (_WARP_PAD - 1)
+    y0i = jnp.clip(y0, -3, h + 1) + (_WARP_PAD - 1)
+    return y0i * wp + x0i, jnp.stack(wx), jnp.stack(wy)
 
   base, wx, wy = _materialised(taps, u1[0, 0])
 
@@ -147,9 +178,116 @@ def _warp_bicubic(pairs: jax.Array, u1: jax.Array, u2: jax.Array) -> jax.Array:
         row = wx[0] * left[..., 0] + wx[1] * left[..., 1] + wx[2] * right[..., 0] + wx[3] * right[..., 1]
         acc = acc + wy[j] * row
       out.append(acc)
-    return jnp.stack(out)
+    return tuple(out)
 
   return _materialised(planes, u1[0, 0])
+
+
+def _select(index: jax.Array, options: list[jax.Array]) -> jax.Array:
+  """Per pixel options[index] (index in [0, len(options)); others give options[0])."""
+  out = options[0]
+  for i in range(1, len(options)):
+    out = jnp.where(index == i, options[i], out)
+  return out
+
+
+def _near_warp(padded: jax.Array, u1, u2, start_x, start_y) -> tuple[jax.Array, ...]:
+  """Bicubic samples where the integer displacement is one of _NEAR values per axis, without gathers.
+
+  Each tap is picked among the planes shifted by the _NEAR displacements (static slices of one
+  dynamic slice), then summed in `_gather_warp`'s order, so both paths give the same bits.
+
+  Args:
+    padded: (C, H + 8, W + 8) planes from `_pad_for_warp`.
+    u1, u2: (H, W) displacements, px.
+    start_x, start_y: int32 scalars from _NEAR_STARTS; the samples are right where floor(u1) -
+      start_x and floor(u2) - start_y lie in [0, _NEAR), garbage elsewhere.
+  Returns:
+    C planes (H, W) float32.
+  """
+  c, hp, wpd = padded.shape
+  h, w = hp - 2 * _WARP_PAD, wpd - 2 * _WARP_PAD
+  x0, y0, wx, wy = _taps(u1, u2, jnp.arange(h, dtype=jnp.float32))
+  dx = x0 - jnp.arange(w, dtype=jnp.int32)[None, :] - start_x
+  dy = y0 - jnp.arange(h, dtype=jnp.int32)[:, None] - start_y
+  # The (H + _NEAR + 2, W + _NEAR + 2) region the taps can reach, so the views below are static.
+  span = (c, h + _NEAR + 2, w + _NEAR + 2)
+  region = jax.lax.dynamic_slice(padded, (0, _WARP_PAD - 1 + start_y, _WARP_PAD - 1 + start_x), span)
+
+  def view(p, row, col):
+    return p[row:row + h, col:col + w]
+
+  out = []
+  for k in range(c):
+    # rows[r]: the 4-tap horizontal sum of region row y + r over each pixel's x window.
+    rows = []
+    for r in range(_NEAR + 3):
+      t = [_select(dx, [view(region[k], r, d + i) for d in range(_NEAR)]) for i in range(4)]
+      rows.append(wx[0] * t[0] + wx[1] * t[1] + wx[2] * t[2] + wx[3] * t[3])
+    acc = 0
+    for j in range(4):
+      acc = acc + wy[j] * _select(dy, [rows[d + j] for d in range(_NEAR)])
+    out.append(acc)
+  return tuple(out)
+
+
+def _best_start(d: jax.Array) -> jax.Array:
+  """The start in _NEAR_STARTS whose run of _NEAR values holds the most of d (int32, (H, W)).
+
+  Counted on every 4th row and column: the choice only steers which path runs, so an estimate does.
+  """
+  d = d[::4, ::4]
+  inside = jnp.stack([jnp.sum((d >= s) & (d < s + _NEAR), dtype=jnp.int32) for s in _NEAR_STARTS])
+  return jnp.asarray(_NEAR_STARTS, jnp.int32)[jnp.argmax(inside)]
+
+
+def _warp_bicubic(planes: tuple[jax.Array, jax.Array], u1: jax.Array,
+                  u2: jax.Array) -> tuple[jax.Array, ...]:
+  """Samples planes at (x + u1, y + u2) bicubically, 0 outside the frame.
+
+  A gather costs ~1 ns per float on CPU, 48 per pixel. Where the integer displacements floor(u) of
+  the frame fall in a run of _NEAR values per axis (the usual case: the catheter moves a few px),
+  `_near_warp` picks the taps from shifted planes instead, 2-3x faster; rows holding a pixel outside
+  the run are redone by gathers (up to _FIX_ROWS of them; with more, the whole frame is). Every
+  path computes the same bits. Levels under _NEAR_MIN_PIXELS always gather.
+
+  Args:
+    planes: (padded, pairs) from `_pad_for_warp`.
+    u1, u2: (H, W) displacement in x and y, px.
+  Returns:
+    C planes (H, W) float32 (separate buffers: slices of one stacked result would be copies).
+  """
+  padded, pairs = planes
+  shape = u1.shape
+  h, w = shape
+  ys = jnp.arange(h, dtype=jnp.float32)
+  if h * w < _NEAR_MIN_PIXELS:
+    return _gather_warp(pairs, u1, u2, ys, shape)
+  _, _, fx, fy = _floors(u1, u2, ys)
+  dx = fx.astype(jnp.int32) - jnp.arange(w, dtype=jnp.int32)[None, :]
+  dy = fy.astype(jnp.int32) - jnp.arange(h, dtype=jnp.int32)[:, None]
+  start_x, start_y = _best_start(dx), _best_start(dy)
+  far = (dx < start_x) | (dx >= start_x + _NEAR) | (dy < start_y) | (dy >= start_y + _NEAR)
+  far_rows = jnp.any(far, axis=1)
+  num_far = jnp.sum(far_rows, dtype=jnp.int32)
+  batch = min(_FIX_ROWS, h)
+
+  def gather():
+    return _gather_warp(pairs, u1, u2, ys, shape)
+
+  def near():
+    samples = _near_warp(padded, u1, u2, start_x, start_y)
+
+    def fix():
+      # Slots past the count hold row 0: redone by gathers, it gets its own (right) values.
+      rows = jnp.nonzero(far_rows, size=batch, fill_value=0)[0]
+      fixed = _gather_warp(pairs, u1[rows], u2[rows], rows.astype(jnp.float32), shape)
+      return tuple(plane.at[rows].set(f) for plane, f in zip(samples, fixed))
+
+    # The samples are this cond's operand, so XLA computes them once, not in each consumer.
+    return jax.lax.cond(num_far > 0, fix, lambda: samples)
+
+  return jax.lax.cond(num_far > batch, gather, near)
 
 
 def _materialised(fn, probe: jax.Array):
@@ -247,11 +385,27 @@ def _median_network(n: int) -> tuple[tuple[int, int, bool, bool], ...]:
   return tuple(reversed(kept))
 
 
+def _edge_pad(u: jax.Array, r: int) -> jax.Array:
+  """(..., H, W) -> (..., H + 2r, W + 2r), border replicated.
+
+  As zero pads and selects, which XLA fuses into the median's network; jnp.pad's 'edge' mode
+  becomes concatenations that each take a pass over memory (the median then costs ~1.3x).
+  """
+  h, w = u.shape[-2:]
+  lead = [(0, 0, 0)] * (u.ndim - 2)
+  p = jax.lax.pad(u, jnp.zeros((), u.dtype), lead + [(r, r, 0), (0, 0, 0)])
+  i = jax.lax.broadcasted_iota(jnp.int32, p.shape, u.ndim - 2)
+  p = jnp.where(i < r, u[..., :1, :], jnp.where(i >= h + r, u[..., -1:, :], p))
+  q = jax.lax.pad(p, jnp.zeros((), u.dtype), lead + [(0, 0, 0), (r, r, 0)])
+  j = jax.lax.broadcasted_iota(jnp.int32, q.shape, u.ndim - 1)
+  return jnp.where(j < r, p[..., :, :1], jnp.where(j >= w + r, p[..., :, -1:], q))
+
+
 def _median_filter(u: jax.Array, ksize: int) -> jax.Array:
   """ksize × ksize median over the last two axes of (..., H, W) float32, border replicated (cv2.medianBlur)."""
   r = ksize // 2
   h, w = u.shape[-2:]
-  p = jnp.pad(u, [(0, 0)] * (u.ndim - 2) + [(r, r), (r, r)], mode='edge')
+  p = _edge_pad(u, r)
   vals = [p[..., dy:dy + h, dx:dx + w] for dy in range(ksize) for dx in range(ksize)]
   n = len(vals)
   vals += [None] * ((1 << (n - 1).bit_length()) - n)
@@ -401,7 +555,8 @@ def tvl1_flow_batch(frames0: jax.Array, frames1: jax.Array, **params) -> jax.Arr
   Takes the keyword parameters of `tvl1_flow`. Under vmap each stopping test runs until every pair
   in the batch has stopped, so a pair may take a few more iterations than alone (they only refine
   it). The flow of a sequence `frames` (T, H, W) from t - 1 to t is
-  `tvl1_flow_batch(frames[:-1], frames[1:])`. On CPU a loop of `tvl1_flow` calls is as fast; the
-  vectorised form is for accelerators.
+  `tvl1_flow_batch(frames[:-1], frames[1:])`. On CPU a loop of `tvl1_flow` calls is faster (under
+  vmap the warp's choice of path becomes a select, so every path runs); the vectorised form is for
+  accelerators.
   """
   return jax.vmap(functools.partial(tvl1_flow, **params))(frames0, frames1)
