@@ -166,17 +166,16 @@ def _tip_angles(frames: np.ndarray, meta: Mapping[str, Any],
   return filled.astype(np.float32), int((~valid).sum())
 
 
-def _shape_images(frames: np.ndarray, masks: np.ndarray, size: int,
-                  params: Mapping[str, Any]) -> tuple[np.ndarray, shape.Box]:
-  """(T, S, S, 3) uint8 masked frames over the sequence's crop window, and that window.
+def _shape_images(frames: np.ndarray, masks: np.ndarray, box: shape.Box, size: int,
+                  params: Mapping[str, Any]) -> np.ndarray:
+  """(T, S, S, 3) uint8 masked frames over the sequence's crop window `box`.
 
   shape.shape_images frame by frame, so one compilation serves every sequence length.
   """
-  box = shape.crop_box(frames.shape[1:3], params.get("crop", "full"), params.get("roi"))
   opts = {k: params[k] for k in ("method", "antialias") if k in params}
   box_arr = jnp.asarray(box, jnp.float32)
   images = [shape.masked_frame(f, m, box_arr, size, **opts) for f, m in zip(frames, masks)]
-  return np.stack([np.asarray(i) for i in images]), box
+  return np.stack([np.asarray(i) for i in images])
 
 
 def _flow_codes(frames: np.ndarray, box: shape.Box, params: Mapping[str, Any],
@@ -226,12 +225,13 @@ def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
   frames = rec.frames
   num_t = frames.shape[0]
   key = jax.random.fold_in(jax.random.key(params["seed"]), zlib.crc32(rec.name.encode()))
-  box = shape.crop_box(frames.shape[1:3], params["shape"].get("crop", "full"), params["shape"].get("roi"))
+  shape_params = params["shape"]
+  box = shape.crop_box(frames.shape[1:3], shape_params.get("crop", "full"), shape_params.get("roi"))
 
   with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
     flow = pool.submit(_flow_codes, frames, box, params, progress)
     masks = _vibe_masks(key, frames, rec.background, params["vibe"])
-    shape_images, _ = _shape_images(frames, masks, s, params["shape"])
+    shape_images = _shape_images(frames, masks, box, s, shape_params)
     angles, angle_missing = _tip_angles(frames, rec.meta, params["tip_angle"])
     codes = flow.result()
   example = {
