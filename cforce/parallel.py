@@ -117,19 +117,32 @@ def initialize(coordinator_address: str = '', num_processes: int = 0, process_id
   return True
 
 
+# The primary's turn may prepare a whole dataset, which takes as long as it takes; a process that dies
+# meanwhile is caught by the coordination service's heartbeats, not by this timeout.
+BARRIER_TIMEOUT_S = 24 * 3600
+
+
 @contextlib.contextmanager
 def primary_first(name: str):
   """Runs the body on process 0 first and on the others after it (one process alone: just runs it),
-  for work whose first run writes files the others then read."""
+  for work whose first run writes files the others then read. `name` must be unique within the job:
+  the coordination service's barriers are one-shot.
+
+  The others wait at a barrier of the distributed runtime's coordination service, which is made for
+  waits of any length, rather than in a device collective: there the first use also connects the
+  processes' gloo pairs, and on a loaded machine, after a long turn of the primary, that connection
+  was seen to time out.
+  """
   if jax.process_count() == 1:
     yield
     return
-  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  from orbax.checkpoint import multihost  # pylint: disable=g-import-not-at-top
+  barrier = multihost.get_barrier_sync_fn()
   if not is_primary():
-    multihost_utils.sync_global_devices(name)
+    barrier(key=name, timeout_ms=BARRIER_TIMEOUT_S * 1000)
   yield
   if is_primary():
-    multihost_utils.sync_global_devices(name)
+    barrier(key=name, timeout_ms=BARRIER_TIMEOUT_S * 1000)
 
 
 def is_primary() -> bool:

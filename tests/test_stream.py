@@ -13,10 +13,13 @@ T_STREAM = 9
 FAST = {'xla_backend_optimization_level': 0}  # tiny networks run a few times: compiling dominates
 
 
-def _config(name):
+IMAGE = 16  # end-to-end networks read (B, T, 16, 16, C) images
+
+
+def _config(name, frozen=True):
   cfg = estimator.default_model_config(name)
   small = lambda v: max(2, v // 64)
-  cfg.backbone.depth, cfg.backbone.width, cfg.backbone.frozen = 18, 8, True
+  cfg.backbone.depth, cfg.backbone.width, cfg.backbone.frozen = 18, 8 if frozen else 2, frozen
   cfg.flow_stack = 2
   cfg.shape_dense, cfg.flow_dense = small(cfg.shape_dense), small(cfg.flow_dense)
   cfg.shape_layers = tuple(small(v) for v in cfg.shape_layers)
@@ -34,8 +37,32 @@ def _inputs(cfg, t, seed=0):
   inputs = {'angle': rng.uniform(-30, 30, (2, t)).astype(np.float32),
             'geometry': rng.normal(size=(2, t, 6)).astype(np.float32)}
   for m in cfg.modalities:
-    inputs[m] = rng.normal(size=(2, t, resnet.feature_dim(18, 8))).astype(np.float32)
+    if cfg.backbone.frozen:
+      inputs[m] = rng.normal(size=(2, t, resnet.feature_dim(18, 8))).astype(np.float32)
+    else:
+      channels = 3 if m == 'shape' else 2 * cfg.flow_stack
+      inputs[m] = rng.normal(size=(2, t, IMAGE, IMAGE, channels)).astype(np.float32)
   return inputs
+
+
+def _variables(net, inputs, mask, seed=1):
+  """Random variables of `net`'s shapes, drawn with NumPy from `jax.eval_shape` of its init so that
+  no initialiser is compiled: fan-in-scaled normal weights, small biases, batch-norm scales near 1,
+  and non-trivial running and standardisation statistics (so both are exercised)."""
+  shapes = jax.eval_shape(lambda x: net.init(jax.random.key(seed), x, mask), inputs)
+  rng = np.random.default_rng(seed)
+
+  def draw(path, leaf):
+    name = jax.tree_util.keystr(path[-1:])
+    if path[0].key in ('stats', 'batch_stats') and 'mean' not in name:
+      x = rng.uniform(0.5, 1.5, leaf.shape)  # standard deviations, variances
+    elif 'mean' in name or 'bias' in name or leaf.ndim < 2:
+      x = (1.0 if 'scale' in name else 0.0) + 0.1 * rng.normal(size=leaf.shape)
+    else:
+      x = rng.normal(size=leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))
+    return np.asarray(x, leaf.dtype)
+
+  return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
 def _stream(net, variables, inputs, t):
@@ -51,16 +78,14 @@ def _stream(net, variables, inputs, t):
   return np.concatenate(out, axis=1)
 
 
+@pytest.mark.parametrize('frozen', [True, False], ids=['frozen', 'end_to_end'])
 @pytest.mark.parametrize('name', estimator.NETWORKS)
-def test_streamed_network_equals_the_offline_network(name):
-  cfg = _config(name)
+def test_streamed_network_equals_the_offline_network(name, frozen):
+  cfg = _config(name, frozen)
   offline, streamed = estimator.build(cfg), estimator.build(cfg, streaming=True)
   inputs = _inputs(cfg, T_STREAM)
   mask = np.ones((2, T_STREAM), bool)
-  variables = jax.jit(lambda x: offline.init(jax.random.key(1), x, mask), compiler_options=FAST)(inputs)
-  rng = np.random.default_rng(2)  # non-trivial statistics, so standardisation is exercised too
-  variables['stats'] = jax.tree_util.tree_map(
-      lambda x: np.asarray(rng.uniform(0.5, 1.5, x.shape), np.float32), variables['stats'])
+  variables = _variables(offline, inputs, mask)
   want = np.asarray(jax.jit(lambda v, x: offline.apply(v, x, mask), compiler_options=FAST)(variables, inputs))
   got = _stream(streamed, variables, inputs, T_STREAM)
   np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
@@ -73,7 +98,7 @@ def test_streamed_transformer_sees_a_bounded_window():
   offline, streamed = estimator.build(cfg), estimator.build(cfg, streaming=True)
   inputs = _inputs(cfg, T_STREAM)
   mask = np.ones((2, T_STREAM), bool)
-  variables = jax.jit(lambda x: offline.init(jax.random.key(1), x, mask), compiler_options=FAST)(inputs)
+  variables = _variables(offline, inputs, mask)
   want = np.asarray(jax.jit(lambda v, x: offline.apply(v, x, mask), compiler_options=FAST)(variables, inputs))
   got = _stream(streamed, variables, inputs, T_STREAM)
   np.testing.assert_allclose(got[:, :4], want[:, :4], atol=1e-5)  # ≤ window + 1 steps: exact
