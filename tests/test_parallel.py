@@ -27,13 +27,13 @@ def _free_port() -> int:
 
 
 def _train(data_dir, workdir, epochs=3, *extra, host_devices=4, env_extra=None):
-  """Starts `cforce.train` on the tiny lstm_mfn (dropout on: its masks must not depend on the split
-  either) in a process that sees `host_devices` CPU devices (0: no XLA flag)."""
+  """Starts `cforce.train` on the tiny gru_concat, both streams and quick to compile (dropout on: its
+  masks must not depend on the split either) in a process that sees `host_devices` CPU devices (0: no XLA flag)."""
   env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
   env['JAX_PLATFORMS'] = 'cpu'
   if host_devices:
     env['XLA_FLAGS'] = f'--xla_force_host_platform_device_count={host_devices}'
-  cmd = [sys.executable, '-m', 'cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_mfn'),
+  cmd = [sys.executable, '-m', 'cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:gru_concat'),
          '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
          f'--config.train.epochs={epochs}', '--config.model.dropout=0.1', *extra]
   return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
