@@ -1,8 +1,17 @@
-"""Fixtures shared across test files."""
+"""Fixtures shared across test files, and one persistent compilation cache for the whole session."""
+
+import os
 
 import pytest
 
 import tinydata
+
+# Every test process, and every command a test starts (they inherit the environment), reads and fills
+# one cache of compiled XLA programs: the tiny networks, ViBe and TV-L1 are then compiled once per
+# machine rather than once per process, and no test writes into the user's ~/.cache.
+_CACHE = tinydata.use_compilation_cache()
+os.environ.update({'CFORCE_JAX_CACHE': _CACHE, 'JAX_COMPILATION_CACHE_DIR': _CACHE,
+                   'JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS': '0.5'})
 
 
 @pytest.fixture(scope='session')

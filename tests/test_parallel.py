@@ -80,7 +80,7 @@ def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
   data_dir = tinydata.write_tiny_dataset(tmp_path / 'prepared')
   one, four, two = tmp_path / 'one', tmp_path / 'four', tmp_path / 'two'
   procs = [_train(data_dir, one, 3, '--config.train.batch_size=4', '--config.train.devices=1'),
-           _train(data_dir, four, 3, '--config.train.batch_size=4'),
+           _train(data_dir, four, 3, '--config.train.batch_size=4', '--config.train.evaluate=False'),
            *_two_processes(data_dir, two, 3)]
   _wait(procs)
   assert [(r['devices'], r['processes']) for r in _log(one)] == [(1, 1)] * 3

@@ -64,7 +64,8 @@ def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path, s
          '--config', str(ROOT / 'experiments' / 'tiny.py'), '--networks', 'lstm_concat,lstm_mfn',
          '--seed', '4', '--num-sequences', '5', '--folds', '2', '--curve', '2', '--curve-sequences', '5',
          '--curve-folds', '1', '--config.data.sim_preset=small', '--config.data.flow_scale=0.125',
-         '--config.train.epochs=1']
+         '--config.train.epochs=1',
+         '--config.data.pad_multiple=48']  # one padded length: one compile per network, shared by the folds
   p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=400)
   assert p.returncode == 0, p.stderr[-2000:]
   page = (tmp_path / 'docs' / 'results.md').read_text()

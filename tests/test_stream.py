@@ -126,14 +126,11 @@ import tiny  # noqa: E402  pylint: disable=g-import-not-at-top,wrong-import-posi
 
 
 @pytest.fixture(scope='module')
-def recordings(tmp_path_factory):
-  tinydata.use_compilation_cache()
-  root = tmp_path_factory.mktemp('stream')
-  tinydata.simulate_and_prepare(root, 4, seed=5)
-  return root
+def recordings(simulated_small):
+  return simulated_small
 
 
-def _train(root, network, frozen=True, **model):
+def _train(root, runs, network, frozen=True, **model):
   c = tiny.get_config(network)
   c.data.raw_dir, c.data.dir = str(root / 'raw'), str(root / 'prepared')
   c.data.pad_multiple, c.data.val_fraction = 48, 0.0
@@ -141,17 +138,18 @@ def _train(root, network, frozen=True, **model):
   c.model.backbone.frozen = frozen
   for k, v in model.items():
     c.model[k] = v
-  run = root / 'runs' / network
+  run = runs / network
   training.train(c, run)
   return run, evaluation.evaluate(run, checkpoint='latest', split='test')
 
 
 @pytest.fixture(scope='module')
-def runs(recordings):
+def runs(recordings, tmp_path_factory):
   """A frozen-feature MFN with the geometry's history, and an end-to-end GRU concat network."""
-  return {'lstm_mfn': _train(recordings, 'lstm_mfn', use_geometry=True, geometry_history=True,
+  out = tmp_path_factory.mktemp('stream-runs')
+  return {'lstm_mfn': _train(recordings, out, 'lstm_mfn', use_geometry=True, geometry_history=True,
                              geometry_skip=True),
-          'gru_concat': _train(recordings, 'gru_concat', frozen=False)}
+          'gru_concat': _train(recordings, out, 'gru_concat', frozen=False)}
 
 
 def _streamed(run, rec, out):
