@@ -66,12 +66,18 @@ def shard_batch(batch: dict[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
 def replicate(tree: Any, mesh: Mesh) -> Any:
   """Places a pytree (the training state) on every device of the mesh. Leaves already there stay;
   values on one local device (bookkeeping scalars set between steps) go through the host, which in
-  a multi-process job every process does with the same value."""
+  a multi-process job every process does with the same value.
+
+  A leaf is kept only when its sharding is this very one, not merely equivalent: an array on the
+  single device of a one-device mesh is laid out the same, but its type lacks the mesh that the
+  jitted step's outputs carry, and the step would be traced and compiled once for each kind."""
   sharding = replicated(mesh)
 
   def put(x):
-    if isinstance(x, jax.Array) and x.sharding.is_equivalent_to(sharding, x.ndim):
+    if isinstance(x, jax.Array) and x.sharding == sharding:
       return x
+    if isinstance(x, jax.Array) and x.is_fully_addressable and x.sharding.is_equivalent_to(sharding, x.ndim):
+      return jax.device_put(x, sharding)  # same buffers, now typed with the mesh
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
       return x  # already global (another process's devices included): placed by a jitted step
     return jax.device_put(np.asarray(x), sharding)
