@@ -1,7 +1,9 @@
 """Figures of the paper's evaluation (Figs 6–9), drawn with matplotlib's Agg backend into PNG files.
 
 Forces are in newtons; X is the tangential and Z the normal axis. Every function writes one file
-atomically (temp name, then rename) and returns its path.
+atomically (temp name, then rename) and returns its path. The figures are `matplotlib.figure.Figure`s
+outside pyplot: drawing them sets no global backend (a live `cforce.stream --plot` window in the same
+process keeps its own), and importing this module costs nothing until a figure is drawn.
 """
 
 from __future__ import annotations
@@ -10,21 +12,23 @@ import os
 import pathlib
 from typing import Mapping, Sequence
 
-import matplotlib
-
-matplotlib.use('Agg')
-import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top,wrong-import-position
-import numpy as np  # pylint: disable=g-import-not-at-top,wrong-import-position
+import numpy as np
 
 AXIS_LABELS = ('X', 'Z')
+
+
+def _subplots(*grid: int, **kwargs):
+  """(figure, axes) like pyplot.subplots, on a Figure of its own that pyplot does not track."""
+  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
+  fig = Figure(figsize=kwargs.pop('figsize'))
+  return fig, fig.subplots(*grid, **kwargs)
 
 
 def _save(fig, path: str | os.PathLike) -> pathlib.Path:
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name('.tmp-' + path.name)
-  fig.savefig(tmp, dpi=120, format='png')
-  plt.close(fig)
+  fig.savefig(tmp, dpi=120, format='png')  # a bare Figure draws on the Agg canvas
   os.replace(tmp, path)
   return path
 
@@ -38,7 +42,7 @@ def force_over_time(path: str | os.PathLike, t: np.ndarray, measured: np.ndarray
     t: (T,) frame times, s. measured, predicted: (T, 2) force, N.
     baselines: {name: (T, 2) force, N} drawn as thin dotted lines beside the network's prediction.
   """
-  fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+  fig, axes = _subplots(2, 1, figsize=(8, 5), sharex=True)
   for i, ax in enumerate(axes):
     ax.plot(t, measured[:, i], color='k', lw=1.2, label='measured')
     for (name, b), color in zip((baselines or {}).items(), ('tab:gray', 'tab:blue', 'tab:green')):
@@ -59,7 +63,7 @@ def error_histogram(path: str | os.PathLike, errors: np.ndarray, bins: int = 50)
   Args:
     errors: (N, 2) predicted − measured force, N.
   """
-  fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+  fig, axes = _subplots(1, 2, figsize=(9, 3.6))
   for i, ax in enumerate(axes):
     e = np.asarray(errors[:, i], np.float64)
     ax.hist(e, bins=bins, density=True, color='tab:blue', alpha=0.5, label='histogram')
@@ -87,7 +91,7 @@ def _kde(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
 def error_boxplot(path: str | os.PathLike, abs_errors: Mapping[str, np.ndarray]) -> pathlib.Path:
   """Fig 8: box plot of |error| (both axes pooled, N) of several networks, whiskers at 1.5 IQR."""
   names: Sequence[str] = list(abs_errors)
-  fig, ax = plt.subplots(figsize=(1.6 * len(names) + 2.5, 4))
+  fig, ax = _subplots(figsize=(1.6 * len(names) + 2.5, 4))
   ax.boxplot([np.ravel(abs_errors[n]) for n in names], flierprops={'markersize': 2})
   ax.set_xticks(range(1, len(names) + 1), names, rotation=20, ha='right', fontsize=8)
   ax.set_ylabel('|error| (N)')
@@ -100,7 +104,7 @@ def learning_curve(path: str | os.PathLike, sizes: Sequence[int],
                    series: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> pathlib.Path:
   """Test MAE (N) against the number of training sequences: {name: (mean per size, std per size)},
   drawn as lines with ±1 std bands on a log-2 x axis."""
-  fig, ax = plt.subplots(figsize=(6, 4))
+  fig, ax = _subplots(figsize=(6, 4))
   x = np.asarray(sizes, np.float64)
   for (name, (mean, std)), color in zip(series.items(), ('tab:red', 'tab:blue', 'tab:gray', 'tab:green')):
     m, s = np.asarray(mean, np.float64), np.asarray(std, np.float64)

@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from cforce import checkpoint as ckpt_lib
@@ -319,6 +318,7 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   # On resume, TensorBoard hides what the previous process logged after the checkpoint it resumes
   # from (those steps are trained again), as the metrics log is truncated to it.
   resumed = int(state['step'])
+  from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top  (0.3 s, with Cloud Storage)
   writer = (SummaryWriter(str(workdir / 'tensorboard'), purge_step=resumed + 1 if resumed else None)
             if primary else _NoWriter())
   rows = parallel.process_rows(int(config.train.batch_size)) if jax.process_count() > 1 else None
