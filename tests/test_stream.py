@@ -115,7 +115,6 @@ import csv  # noqa: E402
 import pathlib  # noqa: E402
 import sys  # noqa: E402
 
-import tinydata  # noqa: E402
 from cforce import evaluation  # noqa: E402
 from cforce import stream  # noqa: E402
 from cforce import training  # noqa: E402
