@@ -4,7 +4,6 @@ import json
 import pathlib
 import sys
 
-import jax
 import numpy as np
 import pytest
 
@@ -103,8 +102,7 @@ def test_predictions_match_a_fresh_forward_pass(runs):
   np.testing.assert_allclose(csv_target[:n], data.examples[i]['force'], rtol=1e-6)
 
 
-def test_cli_latest_and_compare(runs, capsys, monkeypatch):
-  monkeypatch.setenv('CFORCE_JAX_CACHE', jax.config.jax_compilation_cache_dir)
+def test_cli_latest_and_compare(runs, capsys):
   wa, wb = runs['a'][0], runs['b'][0]
   assert evaluate.main(['cforce.evaluate', '--workdir', str(wb), '--checkpoint', 'latest']) == 0
   out = capsys.readouterr().out

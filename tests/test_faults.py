@@ -113,15 +113,14 @@ def test_kill_9_during_training_then_the_same_command_ends_as_an_uninterrupted_r
     data_dir, straight, tmp_path):
   run = tmp_path / 'run'
   log = run / 'metrics.jsonl'
-  env = {**os.environ, 'CFORCE_JAX_CACHE': tinydata.use_compilation_cache()}
   proc = subprocess.Popen(_train_cmd(data_dir, run), stdout=subprocess.DEVNULL,
-                          stderr=subprocess.PIPE, cwd=ROOT, env=env)
+                          stderr=subprocess.PIPE, cwd=ROOT)  # the session's compilation cache (conftest)
   # Killed as soon as the first epoch's line is on disk: before, during or after its checkpoint.
   assert _kill_when(proc, lambda: log.exists() and log.read_text().count('\n') >= 1), \
       proc.stderr.read().decode()[-2000:]
   proc.stderr.close()
   done = subprocess.run(_train_cmd(data_dir, run), capture_output=True, text=True, cwd=ROOT,
-                        timeout=300, env=env)
+                        timeout=300)
   assert done.returncode == 0, done.stderr[-2000:]
   assert _log(run) == _log(straight)
   for a, b in zip(_params(run), _params(straight)):
@@ -142,16 +141,14 @@ def test_kill_9_during_prepare_then_the_same_command_builds_the_same_dataset(tmp
   cmd = [sys.executable, '-m', 'cforce.prepare', '--raw', str(raw), '--image-size', '32',
          '--no-progress', *[a for k, v in tvl1.items() for a in ('--tvl1', f'{k}={v}')]]
   out = tmp_path / 'killed'
-  # The subprocesses find this process's compilations in the shared persistent cache.
-  env = {**os.environ, 'JAX_COMPILATION_CACHE_DIR': tinydata.use_compilation_cache(),
-         'JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS': '0.5'}
+  # The subprocesses find this process's compilations in the session's cache (conftest).
   proc = subprocess.Popen([*cmd, '--out', str(out)], stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL, cwd=ROOT, env=env)
+                          stderr=subprocess.DEVNULL, cwd=ROOT)
   # Killed once two recordings are done: during the third, or while the dataset is written.
   assert _kill_when(proc, lambda: len(list((out / 'cache').glob('seq_*.npz'))) >= 2)
   assert not dataset.is_complete(out)
   again = subprocess.run([*cmd, '--out', str(out)], capture_output=True, text=True, cwd=ROOT,
-                         timeout=300, env=env)
+                         timeout=300)
   assert again.returncode == 0, again.stderr[-2000:]
   assert dataset.dataset_info(out) == dataset.dataset_info(tmp_path / 'straight')
   for a, b in zip(dataset.read_all(out), dataset.read_all(tmp_path / 'straight')):

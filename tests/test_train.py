@@ -172,7 +172,6 @@ def test_strict_json_writes_null_for_non_finite_numbers():
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsys, monkeypatch):
-  monkeypatch.setenv('CFORCE_JAX_CACHE', jax.config.jax_compilation_cache_dir)
   workdir = tmp_path / 'run'
   state, _ = training.train(experiment.resolve_config(_config(data_dir, epochs=1)), workdir)
   good = _leaves(state['params'])
