@@ -14,6 +14,18 @@ A network that does not beat both has not learned to estimate force:
 
 Per-frame geometric features (`geometric_features`): the shape image's area, centroid and second
 central moments (`cforce.preprocess.moments`) and the tip angle in radians.
+
+On simulated recordings, whose truth.npz holds the catheter's true configuration, two references
+bound what any estimator can reach from the video:
+
+  oracle       the same ridge model (history, standardisation, grouped CV) on the *true*
+               configuration instead of the image geometry: the three joint angles and the slide of
+               the pseudo-rigid-body model (truth `q`) and the tissue angle. It is what a perfect
+               reading of the catheter's shape gets with a linear model.
+  noise floor  the noise-free force at the frame times (truth `force_true`) taken as the
+               prediction: its MAE against the logged label is the sensor's noise and offset, which
+               no estimator can go below.
+A recording without that ground truth (a real rig) has neither, and evaluations then omit them.
 """
 
 from __future__ import annotations
@@ -41,6 +53,55 @@ def sequence_design(example: Mapping[str, np.ndarray]) -> np.ndarray:
   return history.causal_history(geometric_features(example['shape'], example['angle']))
 
 
+TRUTH_KEYS = ('q', 'force_true')
+
+
+def _fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray]):
+  """Standardised ridge regression, its strength chosen by sequence-grouped CV (module doc)."""
+  # Imported here: scikit-learn loads in ~1 s, and only evaluation needs it.
+  from sklearn.linear_model import Ridge  # pylint: disable=g-import-not-at-top
+  from sklearn.model_selection import GridSearchCV, GroupKFold  # pylint: disable=g-import-not-at-top
+  from sklearn.pipeline import make_pipeline  # pylint: disable=g-import-not-at-top
+  from sklearn.preprocessing import StandardScaler  # pylint: disable=g-import-not-at-top
+
+  x, y = np.concatenate(designs), np.concatenate([np.asarray(t, np.float64) for t in targets])
+  groups = np.concatenate([np.full(len(t), i) for i, t in enumerate(targets)])
+  pipe = make_pipeline(StandardScaler(), Ridge())
+  folds = min(5, len(targets))
+  if folds < 2:
+    return pipe.set_params(ridge__alpha=1.0).fit(x, y)
+  search = GridSearchCV(pipe, {'ridge__alpha': ALPHAS}, cv=GroupKFold(folds), scoring='neg_mean_absolute_error')
+  search.fit(x, y, groups=groups)
+  return search.best_estimator_
+
+
+def configuration_design(truth: Mapping[str, np.ndarray], tissue_angle_deg: float) -> np.ndarray:
+  """The oracle's (T, 35) design matrix: the causal history of the true configuration q (T, 4)
+  (θ1..θ3 rad, slide mm) and the tissue angle (rad)."""
+  q = np.asarray(truth['q'], np.float64)
+  tissue = np.full((len(q), 1), np.deg2rad(float(tissue_angle_deg)))
+  return history.causal_history(np.concatenate([q, tissue], axis=1))
+
+
+class Oracle:
+  """The true-configuration ridge model of one training split (module doc): `Oracle.fit(examples,
+  truths)`, then `predict(example, truth)`."""
+
+  def __init__(self, ridge):
+    self.ridge = ridge
+
+  @classmethod
+  def fit(cls, examples: Sequence[Mapping[str, np.ndarray]], truths: Sequence[Mapping[str, np.ndarray]]) -> 'Oracle':
+    if not examples:
+      raise ValueError('no training sequences to fit the oracle on')
+    return cls(_fit_ridge([configuration_design(t, e['tissue_angle_deg']) for e, t in zip(examples, truths)],
+                          [e['force'] for e in examples]))
+
+  def predict(self, example: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(T, 2) float64 force, N."""
+    return self.ridge.predict(configuration_design(truth, example['tissue_angle_deg']))
+
+
 class Baselines:
   """The median and ridge baselines of one training split (see module doc).
 
@@ -54,28 +115,10 @@ class Baselines:
   @classmethod
   def fit(cls, examples: Sequence[Mapping[str, np.ndarray]]) -> 'Baselines':
     """Fits both baselines on `examples` (the training sequences: 'shape', 'angle', 'force')."""
-    # Imported here: scikit-learn loads in ~1 s, and only evaluation needs it.
-    from sklearn.linear_model import Ridge  # pylint: disable=g-import-not-at-top
-    from sklearn.model_selection import GridSearchCV, GroupKFold  # pylint: disable=g-import-not-at-top
-    from sklearn.pipeline import make_pipeline  # pylint: disable=g-import-not-at-top
-    from sklearn.preprocessing import StandardScaler  # pylint: disable=g-import-not-at-top
-
     if not examples:
       raise ValueError('no training sequences to fit the baselines on')
-    y = np.concatenate([np.asarray(e['force'], np.float64) for e in examples])
-    median = np.median(y, axis=0)
-    x = np.concatenate([sequence_design(e) for e in examples])
-    groups = np.concatenate([np.full(len(e['force']), i) for i, e in enumerate(examples)])
-    pipe = make_pipeline(StandardScaler(), Ridge())
-    folds = min(5, len(examples))
-    if folds >= 2:
-      search = GridSearchCV(pipe, {'ridge__alpha': ALPHAS}, cv=GroupKFold(folds),
-                            scoring='neg_mean_absolute_error')
-      search.fit(x, y, groups=groups)
-      ridge = search.best_estimator_
-    else:
-      ridge = pipe.set_params(ridge__alpha=1.0).fit(x, y)
-    return cls(median, ridge)
+    median = np.median(np.concatenate([np.asarray(e['force'], np.float64) for e in examples]), axis=0)
+    return cls(median, _fit_ridge([sequence_design(e) for e in examples], [e['force'] for e in examples]))
 
   def predict(self, example: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """{'median': (T, 2), 'ridge': (T, 2)} float64 force, N, of one sequence."""
@@ -92,6 +135,11 @@ def summary(m: dict) -> str:
   """Two lines of an evaluation's metrics (`cforce.evaluate`): the baselines' MAE on the same frames and
   the network's MAE as a multiple of each."""
   b, r = m['baselines'], m['ratio']
+  refs = ''
+  if 'oracle' in b:
+    refs = (f'\n  references (simulator ground truth): true-configuration oracle MAE {b["oracle"]["mae"]:.4f} N, '
+            f'sensor noise floor {b["noise_floor"]["mae"]:.4f} N; network / oracle {r["oracle"]:.2f}×, '
+            f'network / floor {r["noise_floor"]:.2f}×')
   if r['median'] >= 1:
     verdict = 'does NOT beat the median baseline: it has not learned to estimate force'
   elif r['ridge'] < 0.95:
@@ -102,4 +150,4 @@ def summary(m: dict) -> str:
     verdict = 'beats the median but not the ridge baseline'
   return (f'  baselines on the same frames (fitted on the training split): median MAE {b["median"]["mae"]:.4f} N, '
           f'ridge MAE {b["ridge"]["mae"]:.4f} N\n'
-          f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}')
+          f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}{refs}')

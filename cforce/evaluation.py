@@ -9,9 +9,12 @@ of the split and replaces DIR/eval/ (written in a temp folder, then renamed) wit
                          iqr — Table V); split, checkpoint step, network, sequence names; and
                          `baselines`: the same metrics of the median and ridge predictors fitted on the
                          run's training split (cforce.baselines), with `ratio` = network MAE / baseline
-                         MAE — a network that has learned is well under 1 against both
+                         MAE — a network that has learned is well under 1 against both. On
+                         simulated data with ground truth also the true-configuration `oracle`
+                         and the sensor's `noise_floor` (cforce.baselines), the limits of what the
+                         video allows
   predictions.csv        sequence,frame,t,fx,fz,fx_pred,fz_pred,fx_median,fz_median,fx_ridge,fz_ridge
-                         (s, N) — one row per frame
+                         [,fx_oracle,fz_oracle,fx_noise_floor,fz_noise_floor] (s, N) — one row per frame
   force_longest.png      predicted vs measured force over time, longest sequence of the split (Fig 6)
   force_shortest.png     the same for the shortest sequence (Fig 7)
   error_histogram.png    histogram and density of the signed error per axis (Fig 9)
@@ -38,10 +41,12 @@ from cforce import checkpoint as ckpt_lib
 from cforce import experiment
 from cforce import metrics as metrics_lib
 from cforce import plots
+from cforce.data import recording
 from cforce.errors import ConfigError
 from cforce.io import atomic_write_text, to_json
 
 BASELINES = ('median', 'ridge')
+REFERENCES = ('oracle', 'noise_floor')  # only where the recordings have the simulator's ground truth
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred',
               *(f'f{a}_{b}' for b in BASELINES for a in 'xz'))
 _TEMPORAL = {'lstm': 'LSTMs', 'gru': 'GRUs', 'transformer': 'Transformer'}
@@ -49,11 +54,35 @@ _FUSION = {'none': '-', 'concat': 'Concatenation', 'mfn': 'Memory Fusion'}
 _MODALITY = {('shape',): 'Shape', ('flow',): 'Optical Flow', ('shape', 'flow'): 'Shape+Optical Flow'}
 
 
+def ground_truth(data: experiment.Data) -> list[dict[str, np.ndarray]] | None:
+  """The simulator's true configuration and noise-free force (`baselines.TRUTH_KEYS`) of every
+  sequence, from the recordings the dataset was prepared from; None when any lacks them."""
+  raw = data.info.get('raw_dir')
+  if not raw:
+    return None
+  out = []
+  for e in data.examples:
+    t = recording.read_truth(os.path.join(raw, e['name']), baselines_lib.TRUTH_KEYS)
+    if t is None or len(t['q']) != len(e['force']):
+      return None
+    out.append(t)
+  return out
+
+
 def baseline_predictions(data: experiment.Data, indices: Sequence[int]) -> list[dict[str, np.ndarray]]:
   """{'median', 'ridge'} (T_i, 2) force of each sequence in `indices`, both fitted on the run's training
-  split (cforce.baselines)."""
+  split (cforce.baselines), and where the recordings have ground truth {'oracle', 'noise_floor'}
+  too."""
   fitted = baselines_lib.Baselines.fit([data.examples[i] for i in data.split.train])
-  return [fitted.predict(data.examples[i]) for i in indices]
+  preds = [fitted.predict(data.examples[i]) for i in indices]
+  truth = ground_truth(data)
+  if truth is not None:
+    oracle = baselines_lib.Oracle.fit([data.examples[i] for i in data.split.train],
+                                      [truth[i] for i in data.split.train])
+    for p, i in zip(preds, indices):
+      p['oracle'] = oracle.predict(data.examples[i], truth[i])
+      p['noise_floor'] = np.asarray(truth[i]['force_true'], np.float64)
+  return preds
 
 
 def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',
@@ -86,11 +115,12 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   result.update(split=split, checkpoint=str(checkpoint), step=int(step), network=config.model.name,
                 sequences=names)
   base_preds = baseline_predictions(data, indices)
+  columns = [b for b in BASELINES + REFERENCES if b in base_preds[0]]
   result['baselines'] = {}
-  for b in BASELINES:
+  for b in columns:
     m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(target))
     result['baselines'][b] = {k: m[k] for k in ('mae', 'mse', 'rmse', 'mae_pct_range', 'x', 'z')}
-  result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in BASELINES}
+  result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in columns}
 
   final = workdir / 'eval'
   tmp = pathlib.Path(tempfile.mkdtemp(prefix='.eval-', dir=workdir))
@@ -98,12 +128,12 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   try:
     with open(tmp / 'predictions.csv', 'w', newline='') as f:
       w = csv.writer(f)
-      w.writerow(CSV_HEADER)
+      w.writerow(CSV_HEADER + tuple(f'f{a}_{b}' for b in columns[len(BASELINES):] for a in 'xz'))
       for i, p, bp in zip(indices, preds, base_preds):
         e = data.examples[i]
         for t in range(len(p)):
           values = [e['force'][t, 0], e['force'][t, 1], p[t, 0], p[t, 1],
-                    *(bp[b][t, a] for b in BASELINES for a in (0, 1))]
+                    *(bp[b][t, a] for b in columns for a in (0, 1))]
           w.writerow([e['name'], t, f'{float(e["frame_times"][t]):.6f}',
                       *(f'{float(v):.9g}' for v in values)])
     lengths = [len(p) for p in preds]
@@ -112,7 +142,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
       e = data.examples[indices[k]]
       plots.force_over_time(tmp / f'force_{tag}.png', np.asarray(e['frame_times']), e['force'], preds[k],
                             f'{config.model.name}: {tag} {split} sequence {e["name"]} ({lengths[k]} frames)',
-                            baselines=base_preds[k])
+                            baselines={b: base_preds[k][b] for b in BASELINES + REFERENCES[:1] if b in base_preds[k]})
       figures.append(final / f'force_{tag}.png')
     plots.error_histogram(tmp / 'error_histogram.png', np.concatenate(preds) - np.concatenate(target))
     figures.append(final / 'error_histogram.png')
@@ -142,6 +172,11 @@ def read_predictions(path: str | os.PathLike, column: str = 'pred') -> tuple[np.
   return pred, target
 
 
+def _has_column(path: str | os.PathLike, column: str) -> bool:
+  with open(path, newline='') as f:
+    return f'fx_{column}' in next(csv.reader(f), [])
+
+
 def row_labels(config) -> tuple[str, str, str]:
   """(network, fusion, modality) as Table IV names them."""
   m = config.model
@@ -166,8 +201,6 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
   """
   out_dir = pathlib.Path(out_dir)
   abs_errors, net_rows, base_rows = {}, [], {}
-  header = ('| Run | Network | Fusion | Modality | MAE (N) | MSE (N²) | RMSE (N) | MAE / median | '
-            'MAE / ridge | Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |')
   runs = []
   for d in workdirs:
     d = pathlib.Path(d)
@@ -176,8 +209,12 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
       raise ConfigError(f'{path}: missing — run python -m cforce.evaluate --workdir {d} first')
     config = ckpt_lib.load_config(d)
     pred, target = read_predictions(path)
-    base = {b: read_predictions(path, b)[0] for b in BASELINES}
+    base = {b: read_predictions(path, b)[0] for b in BASELINES + REFERENCES if _has_column(path, b)}
     runs.append((d, config, pred, target, base))
+  refs = [b for b in REFERENCES if all(b in r[4] for r in runs)]
+  header = ('| Run | Network | Fusion | Modality | MAE (N) | MSE (N²) | RMSE (N) | ' +
+            ''.join(f'MAE / {b} | ' for b in BASELINES + tuple(refs)) +
+            'Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |')
   shared = all(r[3].shape == runs[0][3].shape and np.array_equal(r[3], runs[0][3]) and
                all(np.allclose(r[4][b], runs[0][4][b]) for b in BASELINES) for r in runs)
   for d, config, pred, target, base in runs:
@@ -185,17 +222,19 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
     while label in abs_errors:
       label += "'"
     m = metrics_lib.error_metrics(pred, target)
-    base_m = {b: metrics_lib.error_metrics(base[b], target) for b in BASELINES}
-    ratios = ' | '.join(f'{m["mae"] / base_m[b]["mae"]:.2f}×' for b in BASELINES)
+    base_m = {b: metrics_lib.error_metrics(base[b], target) for b in BASELINES + tuple(refs)}
+    ratios = ' | '.join(f'{m["mae"] / base_m[b]["mae"]:.2f}×' for b in BASELINES + tuple(refs))
     abs_errors[label] = np.abs(pred - target).ravel()
     net_rows.append(_table_row(label, row_labels(config), m, ratios))
-    for b in BASELINES:
-      name = f'{b} baseline' if shared else f'{label}: {b} baseline'
+    for b in BASELINES + tuple(refs):
+      kind = 'baseline' if b in BASELINES else 'reference'
+      name = f'{b} {kind}' if shared else f'{label}: {b} {kind}'
       if name not in base_rows:
-        base_rows[name] = _table_row(name, ('-', '-', 'train split'), base_m[b], '- | -')
+        base_rows[name] = _table_row(name, ('-', '-', 'train split'), base_m[b],
+                                     ' | '.join('-' for _ in BASELINES + tuple(refs)))
         abs_errors[name] = np.abs(base[b] - target).ravel()
   plots.error_boxplot(out_dir / 'boxplot.png', abs_errors)
-  table = '\n'.join([header, '|' + '---|' * 16, *net_rows, *base_rows.values()]) + '\n'
+  table = '\n'.join([header, '|' + '---|' * (14 + len(refs)), *net_rows, *base_rows.values()]) + '\n'
   atomic_write_text(out_dir / 'table.md', table)
   return table
 

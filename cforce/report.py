@@ -27,6 +27,7 @@ from cforce import metrics as metrics_lib
 from cforce.errors import ConfigError
 
 BASELINES = ('median', 'ridge')
+REFERENCES = ('oracle', 'noise_floor')  # present where the recordings had the simulator's ground truth
 AXES = metrics_lib.AXES
 
 
@@ -100,16 +101,21 @@ def table_iv(rows: Sequence[tuple[str, tuple[str, str, str], Sequence[Mapping]]]
   Each fold's metrics must hold 'baselines' (cforce.evaluation writes them); the median and ridge
   baselines of the first row's folds close the table. The ratios divide mean MAEs over the folds.
   """
-  lines = [TABLE_IV_HEADER, '|' + '---|' * 13]
+  refs = tuple(b for b in REFERENCES if all(b in m['baselines'] for _, _, fm in rows for m in fm))
+  columns = BASELINES + refs
+  header = TABLE_IV_HEADER + ''.join(f' MAE / {b} |' for b in refs)
+  lines = [header, '|' + '---|' * (13 + len(refs))]
   for name, (temporal, fusion, modality), per_fold in rows:
     mae = np.mean([m['mae'] for m in per_fold])
-    ratios = [f'{mae / np.mean([m["baselines"][b]["mae"] for m in per_fold]):.2f}' for b in BASELINES]
+    ratios = [f'{mae / np.mean([m["baselines"][b]["mae"] for m in per_fold]):.2f}' for b in columns]
     lines.append(f'| {name} | {temporal} | {fusion} | {modality} | ' + ' | '.join(metric_columns(per_fold))
                  + f' | {" | ".join(ratios)} |')
-  for b in BASELINES:
+  for b in columns:
     per_fold = [m['baselines'][b] for m in rows[0][2]]
-    lines.append(f'| {b} baseline | - | - | training split | ' + ' | '.join(metric_columns(per_fold)) +
-                 ' | ' + ' | '.join('1.00' if b == o else '-' for o in BASELINES) + ' |')
+    kind = 'baseline' if b in BASELINES else 'reference'
+    what = 'training split' if b != 'noise_floor' else 'true force'
+    lines.append(f'| {b} {kind} | - | - | {what} | ' + ' | '.join(metric_columns(per_fold)) +
+                 ' | ' + ' | '.join('1.00' if b == o else '-' for o in columns) + ' |')
   return '\n'.join(lines) + '\n'
 
 

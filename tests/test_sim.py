@@ -38,7 +38,8 @@ def test_every_sequence_loads(small, recs):
     assert 20 <= rec.num_frames <= 40
     assert rec.frames.shape[1:] == (480, 640, 3)
     assert rec.background is not None
-    assert set(rec.truth) == {"mask", "electrode_mask", "tip_angle_deg", "tip_axis_deg", "tip_xy_px", "contact"}
+    assert set(rec.truth) == {"mask", "electrode_mask", "tip_angle_deg", "tip_axis_deg", "tip_xy_px", "contact",
+                              "q", "joints_px", "force_true"}
     assert rec.truth["mask"].shape == rec.frames.shape[:3] and rec.truth["mask"].dtype == bool
     assert rec.truth["tip_xy_px"].shape == (rec.num_frames, 2)
     # Camera at 10 Hz with slight jitter, sensor at 100 Hz.

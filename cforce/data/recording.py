@@ -354,6 +354,21 @@ def load_recording(path) -> Recording:
                    truth=truth)
 
 
+def read_truth(path: str | os.PathLike, keys: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+  """The arrays `keys` of a recording folder's truth.npz, or None where the recording has no ground
+  truth or lacks one of them (a real rig's recordings; a simulator that did not record them)."""
+  truth_path = pathlib.Path(path) / TRUTH
+  if not truth_path.is_file():
+    return None
+  try:
+    with np.load(truth_path, allow_pickle=False) as z:
+      if not all(k in z.files for k in keys):
+        return None
+      return {k: z[k] for k in keys}
+  except (OSError, ValueError, zipfile.BadZipFile) as e:
+    raise RecordingError(truth_path, f"unreadable ground truth ({e})") from None
+
+
 def summarize(rec: Recording) -> str:
   """One line describing a loaded recording."""
   t = rec.frame_times

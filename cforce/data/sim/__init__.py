@@ -14,7 +14,12 @@ closed at 3.5–4.5 mm/s, plus the overshoot) and happens at the start of the se
 Ground truth (truth.npz), per frame: `mask` (catheter pixels: tube and electrodes, not the sheath),
 `electrode_mask` (tip electrode), `tip_axis_deg` (orientation of the tip link in the image,
 (−90, 90], CCW on screen), `tip_angle_deg` (tip axis relative to the tissue line, folded into
-(−90, 90]), `tip_xy_px` (distal end of the tip, x right, y down) and `contact`.
+(−90, 90]), `tip_xy_px` (distal end of the tip, x right, y down) and `contact`; the catheter's true
+configuration `q` (T, 4) float64 (the three joint angles θ1..θ3 in rad of the pseudo-rigid-body
+model and the shaft's slide s in mm, `mechanics.Trajectory.q` at the frame times), its joint chain in
+image px `joints_px` (T, 6, 2) float32 (sheath exit, section base, J1, J2, J3, tip end; x right, y
+down), and the noise-free force `force_true` (T, 2) float64 N at the frame times (what the logged
+label would be without the sensor's noise and offset).
 """
 
 from __future__ import annotations
@@ -136,6 +141,7 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
   electrode = np.empty((T, render.HEIGHT, render.WIDTH), bool)
   tip_axis = np.empty(T, np.float32)
   tip_xy = np.empty((T, 2), np.float32)
+  joints_px = np.empty((T, 6, 2), np.float32)
   contact = np.empty(T, bool)
   idx = np.round(draw.frame_times / mechanics.STEP_S).astype(int)
   empty_cache: dict[float, np.ndarray] = {}
@@ -151,6 +157,7 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
     d = joints[5] - joints[4]
     tip_axis[k] = render.axis_deg(math.atan2(d[1], d[0]))
     tip_xy[k] = render.to_px(joints[5], s_px)
+    joints_px[k] = render.to_px(joints, s_px)
     contact[k] = traj.contact[i]
   tip_angle = np.array([render.fold_deg(a - seq.tissue_angle_deg) for a in tip_axis], np.float32)
   background = render.render_plate(scene, render.compose_empty(scene, traj.held_stage_mm), rng)
@@ -180,6 +187,10 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
       "tip_axis_deg": tip_axis,
       "tip_xy_px": tip_xy,
       "contact": contact,
+      "q": traj.q[idx].astype(np.float64),
+      "joints_px": joints_px,
+      "force_true": np.stack([np.interp(draw.frame_times, traj.t, traj.force[:, j]) for j in range(2)],
+                             axis=-1),
   }
   return SimulatedSequence(frames=frames, frame_times=draw.frame_times,
                            force_log_times=traj.log_t, force_log=traj.log_force, meta=meta,
