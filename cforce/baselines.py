@@ -56,7 +56,7 @@ def sequence_design(example: Mapping[str, np.ndarray]) -> np.ndarray:
 TRUTH_KEYS = ('q', 'force_true')
 
 
-def _fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray]):
+def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray]):
   """Standardised ridge regression, its strength chosen by sequence-grouped CV (module doc)."""
   # Imported here: scikit-learn loads in ~1 s, and only evaluation needs it.
   from sklearn.linear_model import Ridge  # pylint: disable=g-import-not-at-top
@@ -94,7 +94,7 @@ class Oracle:
   def fit(cls, examples: Sequence[Mapping[str, np.ndarray]], truths: Sequence[Mapping[str, np.ndarray]]) -> 'Oracle':
     if not examples:
       raise ValueError('no training sequences to fit the oracle on')
-    return cls(_fit_ridge([configuration_design(t, e['tissue_angle_deg']) for e, t in zip(examples, truths)],
+    return cls(fit_ridge([configuration_design(t, e['tissue_angle_deg']) for e, t in zip(examples, truths)],
                           [e['force'] for e in examples]))
 
   def predict(self, example: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -118,7 +118,7 @@ class Baselines:
     if not examples:
       raise ValueError('no training sequences to fit the baselines on')
     median = np.median(np.concatenate([np.asarray(e['force'], np.float64) for e in examples]), axis=0)
-    return cls(median, _fit_ridge([sequence_design(e) for e in examples], [e['force'] for e in examples]))
+    return cls(median, fit_ridge([sequence_design(e) for e in examples], [e['force'] for e in examples]))
 
   def predict(self, example: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """{'median': (T, 2), 'ridge': (T, 2)} float64 force, N, of one sequence."""
