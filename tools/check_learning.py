@@ -61,9 +61,14 @@ def main(argv: list[str] | None = None) -> int:
   net, med, ridge = (np.mean([r[k] for r in rows]) for k in ('mae', 'median_mae', 'ridge_mae'))
   print(f'| mean | {net:.4f} ± {summary["mae"]["std"]:.4f} | {med:.4f} | {ridge:.4f} | '
         f'{net / med:.2f} | {net / ridge:.2f} |')
-  (workdir / 'check.json').write_text(json.dumps(
-      {'seed': seed, 'folds': rows, 'network_mae': net, 'median_mae': med, 'ridge_mae': ridge,
-       'ratio_median': net / med, 'ratio_ridge': net / ridge}, indent=2) + '\n')
+  result = {'seed': seed, 'folds': rows, 'network_mae': net, 'median_mae': med, 'ridge_mae': ridge,
+            'ratio_median': net / med, 'ratio_ridge': net / ridge}
+  if all('oracle_mae' in r for r in rows):  # the simulator's ground truth: the limits of the video
+    oracle, floor = (np.mean([r[k] for r in rows]) for k in ('oracle_mae', 'noise_floor_mae'))
+    print(f'true-configuration oracle {oracle:.4f} N (network / oracle {net / oracle:.2f}), '
+          f'sensor noise floor {floor:.4f} N')
+    result.update(oracle_mae=oracle, noise_floor_mae=floor, ratio_oracle=net / oracle)
+  (workdir / 'check.json').write_text(json.dumps(result, indent=2) + '\n')
   return 0 if net < med else 1
 
 
