@@ -10,13 +10,15 @@ For every recording under --raw (cforce.data.recording.list_recordings), per fra
     at t = 0), cropped/resized with the same window as the shape image, vectors rescaled to px of the
     S x S crop, encoded to uint8 (cforce.preprocess.flow_encoding, clip +-flow_bound px);
 then writes cforce.data.dataset (one example per sequence; flow_stack L is metadata, stacking happens
-at read time).
+at read time). These are the stages of the frame pipeline (`cforce.preprocess.stages`), which
+`cforce.stream` runs frame by frame; a further registered stage joins with `stage_names`, and its
+features are written beside these.
 
 Speed: TV-L1 dominates. `flow_scale` < 1 computes it on frames resized by that factor (antialiased
 bilinear) and is the one knob that trades accuracy for time; the default 1.0 is the paper's full
 resolution. Every stage is jit-compiled once per frame size and runs frame by frame (TV-L1 per frame
 pair), dispatched asynchronously; the flow runs in a second thread beside ViBe, the shape images and
-the tip angles. tools/profile_prepare.py times each stage.
+the tip angles (the stages' groups). tools/profile_prepare.py times each stage.
 
 Beam: with `beam` (`--beam`, pipeline options passed through `--beam-options`) the per-recording work
 runs as an Apache Beam pipeline, one element per recording, and TFDS's Beam writer shards the
@@ -34,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import concurrent.futures
 import contextlib
 import hashlib
 import inspect
@@ -45,11 +46,8 @@ import shutil
 import sys
 import tempfile
 import time
-import zlib
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import tqdm
 
@@ -59,7 +57,7 @@ from cforce.data import dataset
 from cforce.data import recording as recording_lib
 from cforce.errors import ConfigError, RecordingError, cli_main, quiet_loggers
 from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
-from cforce.preprocess import frames as frames_lib
+from cforce.preprocess import stages as stages_lib
 
 # Bumped whenever the meaning of a prepared example changes, so older caches are not reused.
 FORMAT = 1
@@ -84,7 +82,9 @@ def make_params(*, image_size: int = 224, flow_stack: int = 1,
                 seed: int = 0, vibe_params: Mapping[str, Any] | None = None,
                 tvl1_params: Mapping[str, Any] | None = None,
                 tip_angle_params: Mapping[str, Any] | None = None,
-                shape_params: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                shape_params: Mapping[str, Any] | None = None,
+                stage_names: Sequence[str] = stages_lib.DEFAULT,
+                stage_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
   """The JSON-serialisable parameter record of a prepared dataset (see `prepare` for the fields)."""
   if image_size < 8:
     raise ConfigError(f"image_size: must be at least 8, got {image_size}")
@@ -104,8 +104,24 @@ def make_params(*, image_size: int = 224, flow_stack: int = 1,
       "tvl1": _check_keys("tvl1", tvl1_params or {}, tvl1.tvl1_flow),
       "tip_angle": _check_keys("tip_angle", tip_angle_params or {}, tip_angle.tip_angle),
       "shape": _check_keys("shape", shape_params or {}, shape.shape_images),
+      "stages": list(_check_stages(stage_names, stage_params or {})),
+      **{name: dict(v) for name, v in (stage_params or {}).items()},
       "format": FORMAT,
   }
+
+
+_BUILT_IN_GROUPS = ("vibe", "tvl1", "tip_angle", "shape")
+
+
+def _check_stages(names: Sequence[str], stage_params: Mapping[str, Any]) -> tuple[str, ...]:
+  """The pipeline's stage names, checked (`stages.resolve`); `stage_params` may only name its stages."""
+  names = tuple(names)
+  stages_lib.resolve(names)
+  unknown = sorted(set(stage_params) - set(names) | set(stage_params) & set(_BUILT_IN_GROUPS))
+  if unknown:
+    raise ConfigError(f"stage parameters for {', '.join(unknown)}: not a further stage of the pipeline "
+                      f"{', '.join(names)}")
+  return names
 
 
 def _digest(*parts: Any) -> str:
@@ -134,119 +150,44 @@ def fingerprint(rec_dir: pathlib.Path) -> str:
 # One recording.
 
 
-def _vibe_masks(key: jax.Array, frames: np.ndarray, background: np.ndarray | None,
-                params: Mapping[str, Any]) -> np.ndarray:
-  """(T, H, W) bool ViBe foreground, one jitted step per frame (compiled once per frame size, where a
-  `lax.scan` over the sequence would compile once per length)."""
-  init_key, step_key = jax.random.split(key)
-  state = frames_lib.vibe_init(init_key, frames[0] if background is None else background, **params)
-  masks = []
-  for frame, k in zip(frames, jax.random.split(step_key, frames.shape[0])):
-    state, mask = frames_lib.vibe_step(state, frame, k)
-    masks.append(mask)
-  return np.stack([np.asarray(m) for m in masks])
-
-
-def _tip_angles(frames: np.ndarray, meta: Mapping[str, Any],
-                params: Mapping[str, Any]) -> tuple[np.ndarray, int]:
-  """(T,) float32 tip angle relative to the tissue (degrees) and the number of frames without one.
-
-  A frame where no tip electrode is found takes the angle of the last frame that had one (what a
-  live estimator would know); frames before the first detection take the first detected angle, and
-  a recording with none at all gets zeros. Frame by frame, compiled once per frame size and scale.
-  """
-  results = [tip_angle.tip_angle(f, meta["tissue_angle_deg"], meta["mm_per_px"], **params)
-             for f in frames]
-  angles = np.array([r.angle_deg for r in results], np.float32)
-  valid = np.array([r.valid for r in results], bool)
-  if not valid.any():
-    return np.zeros_like(angles), int(valid.size)
-  last = np.maximum.accumulate(np.where(valid, np.arange(valid.size), -1))
-  filled = np.where(last >= 0, angles[np.maximum(last, 0)], angles[np.argmax(valid)])
-  return filled.astype(np.float32), int((~valid).sum())
-
-
-def _shape_images(frames: np.ndarray, masks: np.ndarray, box: shape.Box, size: int,
-                  params: Mapping[str, Any]) -> np.ndarray:
-  """(T, S, S, 3) uint8 masked frames over the sequence's crop window `box`.
-
-  shape.shape_images frame by frame, so one compilation serves every sequence length.
-  """
-  opts = {k: params[k] for k in ("method", "antialias") if k in params}
-  box_arr = jnp.asarray(box, jnp.float32)
-  images = [shape.masked_frame(f, m, box_arr, size, **opts) for f, m in zip(frames, masks)]
-  return np.stack([np.asarray(i) for i in images])
-
-
-def _flow_codes(frames: np.ndarray, box: shape.Box, params: Mapping[str, Any],
-                progress: tqdm.tqdm | None) -> np.ndarray:
-  """(T, S, S, 2) uint8 flow codes: TV-L1 from gray frame t-1 to t (zero motion at t = 0), at
-  `flow_scale`, over the shape image's crop window `box` (see `compute_example`)."""
-  s = params["image_size"]
-  num_t, height, width = frames.shape[:3]
-  # The crop window of the shape image in full-resolution px maps to the flow grid by the same factors.
-  fh, fw = frames_lib.flow_grid(height, width, params["flow_scale"])
-  flow_box = frames_lib.flow_window(box, height, width, (fh, fw))
-  # The flow window is resampled like the shape image (shape.shape_images' method and antialias).
-  resample = {"method": params["shape"].get("method", "linear"),
-              "antialias": bool(params["shape"].get("antialias", True))}
-  codes = [np.full((s, s, 2), flow_encoding.ZERO_CODE, np.uint8)]
-  prev = frames_lib.flow_gray(frames[0], (fh, fw))
-  for t in range(1, num_t):
-    cur = frames_lib.flow_gray(frames[t], (fh, fw))
-    flow = tvl1.tvl1_flow(prev, cur, **params["tvl1"])
-    codes.append(frames_lib.crop_encode(flow, flow_box, s, params["flow_bound"], resample["method"],
-                              resample["antialias"]))
-    prev = cur
-    if progress is not None:
-      codes[-1].block_until_ready()
-      progress.update(1)
-  return np.stack([np.asarray(c) for c in codes])
-
-
 def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
                     progress: tqdm.tqdm | None = None) -> tuple[dict[str, Any], dict[str, int]]:
-  """The prepared example of one recording (keys and dtypes of cforce.data.dataset).
-
-  The flow (TV-L1: most of the time) runs in a second thread beside ViBe, the shape images and the
-  tip angles: alone, their XLA programs (small, or serial while loops) leave a second core idle.
+  """The prepared example of one recording: the frame pipeline (`cforce.preprocess.stages`) over
+  its frames, and the recording's force and metadata.
 
   Args:
     rec: a loaded recording.
     params: from `make_params`.
-    progress: optional bar advanced by one per frame pair of flow.
+    progress: optional bar advanced by one per frame of flow.
 
   Returns:
-    (example, stats): example with shape (T,S,S,3) uint8, flow (T,S,S,2) uint8, angle (T,) float32
-    deg, force (T,2) float32 N, frame_times (T,) float32 s, length, amplitude_mm, frequency_hz,
-    tissue_angle_deg, name; stats {'angle_missing': frames without a detected tip electrode}.
+    (example, stats): example with every feature of the pipeline (by default shape (T,S,S,3) uint8,
+    flow (T,S,S,2) uint8, angle (T,) float32 deg), force (T,2) float32 N, frame_times (T,) float32 s,
+    length, amplitude_mm, frequency_hz, tissue_angle_deg, name; stats {'angle_missing': frames
+    without a detected tip electrode}.
   """
-  s = params["image_size"]
-  frames = rec.frames
-  num_t = frames.shape[0]
-  key = jax.random.fold_in(jax.random.key(params["seed"]), zlib.crc32(rec.name.encode()))
-  shape_params = params["shape"]
-  box = shape.crop_box(frames.shape[1:3], shape_params.get("crop", "full"), shape_params.get("roi"))
-
-  with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
-    flow = pool.submit(_flow_codes, frames, box, params, progress)
-    masks = _vibe_masks(key, frames, rec.background, params["vibe"])
-    shape_images = _shape_images(frames, masks, box, s, shape_params)
-    angles, angle_missing = _tip_angles(frames, rec.meta, params["tip_angle"])
-    codes = flow.result()
-  example = {
-      "shape": np.asarray(shape_images, np.uint8),
-      "flow": codes,
-      "angle": np.asarray(angles, np.float32),
+  names = stages_lib.names_of(params)
+  ctx = stages_lib.Context(params=params, first_frame=rec.frames[0], meta=rec.meta, background=rec.background,
+                           name=rec.name)
+  on_frame = None
+  if progress is not None:
+    def on_frame(stage):
+      if stage == "flow":
+        progress.update(1)
+  outputs = stages_lib.run_sequence(names, ctx, rec.frames, on_frame)
+  specs = stages_lib.feature_specs(names)
+  example = {k: np.asarray(outputs[k], spec.dtype) for k, spec in specs.items()}
+  example.update({
       "force": np.asarray(rec.force, np.float32),
       "frame_times": np.asarray(rec.frame_times, np.float32),
-      "length": np.int32(num_t),
+      "length": np.int32(rec.num_frames),
       "amplitude_mm": np.float32(rec.meta["amplitude_mm"]),
       "frequency_hz": np.float32(rec.meta["frequency_hz"]),
       "tissue_angle_deg": np.float32(rec.meta["tissue_angle_deg"]),
       "name": rec.name,
-  }
-  return example, {"angle_missing": angle_missing}
+  })
+  missing = int((~outputs["angle_valid"]).sum()) if "angle_valid" in outputs else 0
+  return example, {"angle_missing": missing}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -292,7 +233,7 @@ def _compute_locally(todo: list[pathlib.Path], entries: Mapping[str, pathlib.Pat
     for p in todo:
       rec = recording_lib.load_recording(p)
       bar.set_postfix_str(p.name)
-      with tqdm.tqdm(total=max(rec.num_frames - 1, 0), desc=f"flow {p.name}", unit="frame",
+      with tqdm.tqdm(total=rec.num_frames, desc=f"flow {p.name}", unit="frame",
                      leave=False, disable=not progress) as frame_bar:
         example, stats = compute_example(rec, params, frame_bar if progress else None)
       _save_example(entries[p.name], example, stats)
@@ -385,7 +326,9 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
             vibe_params: Mapping[str, Any] | None = None,
             tvl1_params: Mapping[str, Any] | None = None,
             tip_angle_params: Mapping[str, Any] | None = None,
-            shape_params: Mapping[str, Any] | None = None, keep_cache: bool = True,
+            shape_params: Mapping[str, Any] | None = None,
+            stage_names: Sequence[str] = stages_lib.DEFAULT,
+            stage_params: Mapping[str, Mapping[str, Any]] | None = None, keep_cache: bool = True,
             force: bool = False, progress: bool = True, skip_bad: bool = False,
             beam: str | None = None) -> pathlib.Path:
   """Builds (or finds) the prepared dataset of the recordings in raw_dir.
@@ -401,6 +344,8 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
     seed: seed of the ViBe randomness (each recording folds in a hash of its name).
     vibe_params, tvl1_params, tip_angle_params, shape_params: keyword overrides of vibe.init,
       tvl1.tvl1_flow, tip_angle.tip_angle and shape.shape_images (paper values by default).
+    stage_names: the frame pipeline, registered `cforce.preprocess.stages` in order (default: vibe,
+      shape, tip_angle, flow); stage_params: {stage: parameters} of the stages beyond those four.
     keep_cache: keep <out>/cache after a successful build (lets a later build with more recordings
       reuse the finished ones); False deletes it.
     force: rebuild even when a finished dataset with the same parameters is there.
@@ -424,7 +369,7 @@ def prepare(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, *, image_siz
   params = make_params(image_size=image_size, flow_stack=flow_stack, flow_bound=flow_bound,
                        flow_scale=flow_scale, seed=seed, vibe_params=vibe_params,
                        tvl1_params=tvl1_params, tip_angle_params=tip_angle_params,
-                       shape_params=shape_params)
+                       shape_params=shape_params, stage_names=stage_names, stage_params=stage_params)
   out = pathlib.Path(out_dir)
   if out.exists() and not out.is_dir():
     raise ConfigError(f"{out}: is a file, not a dataset folder")
@@ -504,7 +449,8 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
     examples = ("CachedExamples" >> beam.Create([str(entries[p.name]) for p in rec_dirs])
                 | "Spread" >> beam.Reshuffle() | "Load" >> beam.Map(_load_cached))
   dataset.write(out_dir, image_size=params["image_size"], metadata=metadata, examples=examples,
-                progress=progress, beam_options=beam_options)
+                progress=progress, beam_options=beam_options,
+                stage_features=stages_lib.feature_specs(stages_lib.names_of(params)))
   if not keep_cache:
     shutil.rmtree(cache, ignore_errors=True)
   return out_dir

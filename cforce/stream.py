@@ -38,8 +38,7 @@ import pathlib
 import sys
 import tempfile
 import time
-import zlib
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -53,12 +52,11 @@ from cforce.errors import CheckpointError, ConfigError, RecordingError, cli_main
 from cforce.models import estimator
 from cforce.models import features as features_lib
 from cforce.models import resnet
-from cforce.preprocess import flow_encoding, moments, shape, tip_angle, tvl1
-from cforce.preprocess import frames as frames_lib
+from cforce.preprocess import flow_encoding, moments
+from cforce.preprocess import stages as stages_lib
 
 PREPROCESS_FILE = 'preprocess.json'
-STAGES = ('vibe', 'shape', 'tip_angle', 'flow', 'backbone', 'network')
-_KEY_CHUNK = 4096
+STAGES = ('vibe', 'shape', 'tip_angle', 'flow', 'backbone', 'network')  # what `step` times
 
 
 @dataclasses.dataclass
@@ -148,18 +146,24 @@ def load_run(workdir: str | os.PathLike, checkpoint: str | int = 'best') -> Run:
              checkpoint_step=int(step), backbones=backbones, network_step=jax.jit(network))
 
 
-def _frame_keys(name: str, seed: int) -> tuple[jax.Array, jax.Array]:
-  """(ViBe init key, per-frame step key root) of a sequence, as `cforce.prepare` derives them."""
-  key = jax.random.fold_in(jax.random.key(seed), zlib.crc32(name.encode()))
-  return tuple(jax.random.split(key))
+def stream_stages(run: Run, extra: Sequence[str] = ()) -> tuple[str, ...]:
+  """The stages of the run's frame pipeline that the network reads (a flow-only network skips ViBe,
+  the shape image and the tip angle), and those that `extra` outputs need."""
+  wanted = list(extra)
+  if 'shape' in run.config.model.modalities:
+    wanted += ['shape', 'angle']
+  if 'flow' in run.config.model.modalities:
+    wanted += ['flow']
+  return stages_lib.needed(stages_lib.names_of(run.params), wanted)
 
 
 def init(run: Run, first_frame: np.ndarray, meta: Mapping[str, Any], *, background: np.ndarray | None = None,
-         name: str = '') -> dict[str, Any]:
+         name: str = '', extra: Sequence[str] = ()) -> dict[str, Any]:
   """The stream's state before `first_frame` (H, W, 3) uint8 is stepped (see module doc).
 
   meta: the recording's metadata (tissue_angle_deg, mm_per_px). name: the sequence name that seeds
-  ViBe's randomness as `cforce.prepare` does (any string for a live camera).
+  ViBe's randomness as `cforce.prepare` does (any string for a live camera). extra: outputs of further
+  stages of the run's pipeline to compute too; every frame's outputs are in `state['outputs']`.
   """
   frame = np.asarray(first_frame)
   if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
@@ -168,23 +172,13 @@ def init(run: Run, first_frame: np.ndarray, meta: Mapping[str, Any], *, backgrou
     if k not in meta:
       raise ConfigError(f'stream metadata: {k} is required')
   p = run.params
-  h, w = frame.shape[:2]
-  init_key, step_key = _frame_keys(name, int(p['seed']))
-  base = frame if background is None else np.asarray(background)
-  if base.shape != frame.shape:
-    raise RecordingError('background', f'{base.shape} differs in size from the frames {frame.shape}')
-  grid = frames_lib.flow_grid(h, w, float(p['flow_scale']))
-  box = shape.crop_box((h, w), p['shape'].get('crop', 'full'), p['shape'].get('roi'))
+  names = stream_stages(run, extra)
+  ctx = stages_lib.Context(params=p, first_frame=frame, meta=dict(meta), background=background, name=name)
   s, flow_stack = int(p['image_size']), int(p['flow_stack'])
   return {
-      'frame_hw': (h, w), 't': 0, 'meta': dict(meta),
-      'vibe': frames_lib.vibe_init(init_key, base, **p['vibe']),
-      'step_key': step_key, 'keys': jax.random.split(step_key, _KEY_CHUNK),
-      'box': box, 'box_arr': jnp.asarray(box, jnp.float32),
-      'grid': grid, 'flow_box': frames_lib.flow_window(box, h, w, grid),
-      'prev_gray': None,
+      'frame_hw': frame.shape[:2], 't': 0, 'stages': names, 'pipeline': stages_lib.init(names, ctx),
+      'outputs': {},
       'flow_ring': np.full((flow_stack, s, s, 2), flow_encoding.ZERO_CODE, np.uint8),
-      'angle': None,
       'carry': run.carry0,
   }
 
@@ -209,44 +203,24 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
   frame = np.asarray(frame)
   if frame.shape[:2] != state['frame_hw'] or frame.ndim != 3 or frame.shape[-1] != 3:
     raise RecordingError(f"frame {state['t']}", f"is {frame.shape}, the stream started with "
-                         f"{state['frame_hw'] + (3,)}")
-  p, cfg = run.params, run.config
-  s = int(p['image_size'])
+                         f"{tuple(state['frame_hw']) + (3,)}")
+  cfg = run.config
   state = dict(state)
-  t = state['t']
-  if t >= len(state['keys']):
-    state['keys'] = jax.random.split(state['step_key'], (t // _KEY_CHUNK + 1) * _KEY_CHUNK)
-  # The shape image, tip angle and moments feed the shape stream only: a flow-only network skips them.
-  image, angle, geometry = None, 0.0, np.zeros((1, 1, 6), np.float32)
+  pipeline, out = stages_lib.step(state['stages'], state['pipeline'], frame, timings,
+                                  _timed if timings is not None else None)
+  state['pipeline'], state['outputs'] = pipeline, out
+  batch = {'mask': np.ones((1, 1), bool)}
+  raw = {}
   if 'shape' in cfg.model.modalities:
-    vibe_state, mask = _timed(timings, 'vibe', lambda: frames_lib.vibe_step(state['vibe'], frame, state['keys'][t]))
-    state['vibe'] = vibe_state
-    opts = {k: p['shape'][k] for k in ('method', 'antialias') if k in p['shape']}
-    image = np.asarray(_timed(timings, 'shape', lambda: shape.masked_frame(frame, mask, state['box_arr'], s, **opts)))
-    res = _timed(timings, 'tip_angle', lambda: tip_angle.tip_angle(
-        frame, state['meta']['tissue_angle_deg'], state['meta']['mm_per_px'], **p['tip_angle']))
-    if bool(res.valid):
-      state['angle'] = float(res.angle_deg)
-    angle = 0.0 if state['angle'] is None else state['angle']
-    geometry = moments.shape_moments(image[None])[None]
-
-  def flow():
-    gray = frames_lib.flow_gray(frame, state['grid'])
-    if state['prev_gray'] is None:
-      code = jnp.full((s, s, 2), flow_encoding.ZERO_CODE, jnp.uint8)
-    else:
-      field = tvl1.tvl1_flow(state['prev_gray'], gray, **p['tvl1'])
-      code = frames_lib.crop_encode(field, state['flow_box'], s, float(p['flow_bound']),
-                                    p['shape'].get('method', 'linear'), bool(p['shape'].get('antialias', True)))
-    return gray, code
-
-  raw = {'shape': image}
+    raw['shape'] = np.asarray(out['shape'])
+    batch['angle'] = np.full((1, 1), out['angle'], np.float32)
+    batch['geometry'] = moments.shape_moments(raw['shape'][None])[None]
+  else:
+    batch['angle'] = np.zeros((1, 1), np.float32)
+    batch['geometry'] = np.zeros((1, 1, 6), np.float32)
   if 'flow' in cfg.model.modalities:
-    state['prev_gray'], code = _timed(timings, 'flow', flow)
-    state['flow_ring'] = np.concatenate([state['flow_ring'][1:], np.asarray(code)[None]])
+    state['flow_ring'] = np.concatenate([state['flow_ring'][1:], np.asarray(out['flow'])[None]])
     raw['flow'] = np.concatenate(list(state['flow_ring']), axis=-1)  # (S, S, 2L), oldest first
-
-  batch = {'angle': np.full((1, 1), angle, np.float32), 'mask': np.ones((1, 1), bool), 'geometry': geometry}
   for m in cfg.model.modalities:
     if m in run.backbones:
       apply, variables = run.backbones[m]
@@ -255,7 +229,7 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
       batch[m] = raw[m][None, None]
   force, carry = _timed(timings, 'network', lambda: run.network_step(run.variables, state['carry'], batch))
   state['carry'] = carry
-  state['t'] = t + 1
+  state['t'] += 1
   return state, np.asarray(force, np.float32)[0, 0]
 
 

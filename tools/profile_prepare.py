@@ -7,7 +7,7 @@ Simulates one recording with the project's simulator (cforce.data.sim, 640×480)
 recording format (PNG frames) to a temp folder (or --workdir), and times, per frame:
 
   load        cforce.data.recording.load_recording (PNG decode, CSVs, meta), divided by T
-  vibe        frames.vibe_step, the mask copied to the host (as `prepare._vibe_masks` does)
+  vibe        frames.vibe_step, the mask copied to the host (as the frame pipeline's vibe stage does)
   shape       shape.masked_frame (mask x frame, crop, resize to S x S), copied to the host
   tip_angle   tip_angle.tip_angle at full resolution, angle and validity read on the host
   gray        frames.flow_gray (RGB -> gray, antialiased resize to the flow grid)
@@ -79,7 +79,7 @@ def stage_times(rec: recording_lib.Recording, params) -> dict[str, list[float]]:
   times: dict[str, list[float]] = {k: [] for k in STAGES if k != 'load'}
   key = jax.random.fold_in(jax.random.key(params['seed']), zlib.crc32(rec.name.encode()))
 
-  # ViBe (prepare._vibe_masks): the masks come back to the host as numpy.
+  # ViBe (the vibe stage): the masks come back to the host as numpy.
   init_key, step_key = jax.random.split(key)
   state = frames_lib.vibe_init(init_key, frames[0] if rec.background is None else rec.background,
                                **params['vibe'])
@@ -90,7 +90,7 @@ def stage_times(rec: recording_lib.Recording, params) -> dict[str, list[float]]:
     masks.append(np.asarray(mask))
     times['vibe'].append(time.perf_counter() - start)
 
-  # Shape images (prepare._shape_images).
+  # Shape images (the shape stage).
   sp = params['shape']
   box = shape.crop_box(frames.shape[1:3], sp.get('crop', 'full'), sp.get('roi'))
   opts = {k: sp[k] for k in ('method', 'antialias') if k in sp}
@@ -100,7 +100,7 @@ def stage_times(rec: recording_lib.Recording, params) -> dict[str, list[float]]:
     np.asarray(shape.masked_frame(f, m, box_arr, s, **opts))
     times['shape'].append(time.perf_counter() - start)
 
-  # Tip angle (prepare._tip_angles): the angle and validity are read per frame on the host.
+  # Tip angle (the tip_angle stage): the angle and validity are read per frame on the host.
   meta = rec.meta
   for f in frames:
     start = time.perf_counter()

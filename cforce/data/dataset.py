@@ -33,12 +33,13 @@ name; both give the same examples under the same keys (the sequence names).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import pathlib
 import shutil
 import tempfile
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -51,16 +52,36 @@ SPLIT = "train"
 _INCOMPLETE_PREFIX = ".incomplete-"
 
 
-def features(image_size: int) -> tfds.features.FeaturesDict:
-  """The feature spec of one example (one sequence) at S = image_size."""
+@dataclasses.dataclass(frozen=True)
+class FeatureSpec:
+  """A per-frame output of a preprocessing stage, as the dataset stores it: its shape without the
+  time axis given S = image_size, dtype, description and TFDS tensor encoding."""
+  shape: Callable[[int], tuple[int, ...]]
+  dtype: Any
+  doc: str
+  encoding: str = "none"
+
+
+# What the paper's stages write (cforce.preprocess.stages.DEFAULT).
+DEFAULT_FEATURES = {
+    "shape": FeatureSpec(lambda s: (s, s, 3), np.uint8, "frame masked by the ViBe foreground, cropped/resized, RGB",
+                         "zlib"),
+    "flow": FeatureSpec(lambda s: (s, s, 2), np.uint8, "TV-L1 flow t-1 -> t, px of the crop, flow_encoding codes",
+                        "zlib"),
+    "angle": FeatureSpec(lambda s: (), np.float32, "tip angle relative to the tissue, degrees"),
+}
+
+
+def features(image_size: int, stage_features: Mapping[str, FeatureSpec] | None = None) -> tfds.features.FeaturesDict:
+  """The feature spec of one example (one sequence) at S = image_size: the per-frame outputs of the
+  frame pipeline's stages (`cforce.preprocess.stages.feature_specs`; None: `DEFAULT_FEATURES`), then
+  the force, the frame times and the sequence's metadata."""
   s = int(image_size)
+  stage_features = DEFAULT_FEATURES if stage_features is None else stage_features
+  per_frame = {name: tfds.features.Tensor(shape=(None, *spec.shape(s)), dtype=spec.dtype, encoding=spec.encoding,
+                                          doc=spec.doc) for name, spec in stage_features.items()}
   return tfds.features.FeaturesDict({
-      "shape": tfds.features.Tensor(shape=(None, s, s, 3), dtype=np.uint8, encoding="zlib",
-                                    doc="frame masked by the ViBe foreground, cropped/resized, RGB"),
-      "flow": tfds.features.Tensor(shape=(None, s, s, 2), dtype=np.uint8, encoding="zlib",
-                                   doc="TV-L1 flow t-1 -> t, px of the crop, flow_encoding codes"),
-      "angle": tfds.features.Tensor(shape=(None,), dtype=np.float32,
-                                    doc="tip angle relative to the tissue, degrees"),
+      **per_frame,
       "force": tfds.features.Tensor(shape=(None, 2), dtype=np.float32, doc="(Fx, Fz), newtons"),
       "frame_times": tfds.features.Tensor(shape=(None,), dtype=np.float32, doc="seconds"),
       "length": tfds.features.Scalar(dtype=np.int32, doc="number of frames T"),
@@ -83,7 +104,8 @@ class CforceDataset(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   code_path = None
 
   def __init__(self, *, data_dir: str | os.PathLike, image_size: int, metadata: dict[str, Any],
-               examples: Callable[[], Iterable[dict[str, Any]]] | Any):
+               examples: Callable[[], Iterable[dict[str, Any]]] | Any,
+               stage_features: Mapping[str, Any] | None = None):
     """
     Args:
       data_dir: the TFDS data_dir the dataset is written under (``<data_dir>/cforce/1.0.0``).
@@ -92,7 +114,9 @@ class CforceDataset(tfds.core.GeneratorBasedBuilder, skip_registration=True):
       examples: either a zero-argument callable, called once at write time, yielding example dicts
         with the keys of `features`; or an Apache Beam PTransform applied to the pipeline's start
         that produces those dicts (then `download_and_prepare` needs Beam options or a runner).
+      stage_features: the frame pipeline's features (`features`); None = the default pipeline's.
     """
+    self._stage_features = stage_features
     self._image_size = int(image_size)
     self._metadata = dict(metadata)
     self._examples = examples
@@ -103,7 +127,7 @@ class CforceDataset(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         builder=self,
         description="cforce catheter contact-force sequences: ViBe shape image, TV-L1 flow, tip "
                     "angle and (Fx, Fz) force per frame; one example per recorded sequence.",
-        features=features(self._image_size),
+        features=features(self._image_size, self._stage_features),
         metadata=tfds.core.MetadataDict(self._metadata),
     )
 
@@ -140,7 +164,7 @@ def is_complete(data_dir: str | os.PathLike) -> bool:
 
 def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, Any],
           examples: Callable[[], Iterable[dict[str, Any]]] | Any, progress: bool = True,
-          beam_options: Any = None) -> pathlib.Path:
+          beam_options: Any = None, stage_features: Mapping[str, Any] | None = None) -> pathlib.Path:
   """Writes the dataset under data_dir atomically, replacing any dataset already there.
 
   The dataset is built in a hidden sibling folder ``<data_dir>/.incomplete-*`` and renamed to
@@ -165,7 +189,7 @@ def write(data_dir: str | os.PathLike, *, image_size: int, metadata: dict[str, A
   tmp = pathlib.Path(tempfile.mkdtemp(prefix=_INCOMPLETE_PREFIX, dir=data_dir))
   try:
     builder = CforceDataset(data_dir=tmp, image_size=image_size, metadata=metadata,
-                            examples=examples)
+                            examples=examples, stage_features=stage_features)
     # TFDS prints "Downloading and preparing dataset ..." to stdout; nothing is downloaded here.
     tfds.display_progress_bar(progress)
     # Beam's runner logs its internals at WARNING; its failures still raise.
