@@ -47,6 +47,9 @@ from cforce.models import resnet
 Batch = dict[str, np.ndarray]
 State = dict[str, Any]
 
+SCHEDULES = ('constant', 'warmup_cosine')  # optim.schedule (cforce.training.schedule)
+SPLITS = ('paper', 'kfold')                # data.split (cforce.data.pipeline.make_split)
+
 
 def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """A copy with derived paths filled in (absolute) and the fields the trainer reads checked.
@@ -65,10 +68,26 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
     d.features_dir = os.path.join(d.dir, 'features')
   for k in ('raw_dir', 'dir', 'features_dir'):
     d[k] = os.path.abspath(d[k])
+  m = c.model
+  # Every enumerated field, with its choices: an unknown value is one line here, before anything runs.
+  choices = [
+      ('model.name', m.name, estimator.NETWORKS),
+      ('model.temporal', m.temporal, estimator.TEMPORAL),
+      ('model.fusion', m.fusion, estimator.FUSIONS),
+      ('model.backbone.variant', m.backbone.variant, resnet.VARIANTS),
+      ('model.backbone.normalization_shape', m.backbone.normalization_shape, resnet.NORMALIZATIONS),
+      ('model.backbone.normalization_flow', m.backbone.normalization_flow, resnet.NORMALIZATIONS),
+      ('loss.kind', c.loss.kind, losses.KINDS),
+      ('optim.schedule', c.optim.schedule, SCHEDULES),
+      ('data.split', d.split, SPLITS),
+      ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
+  ]
+  if m.backbone.get('variant_flow', ''):
+    choices.append(('model.backbone.variant_flow', m.backbone.variant_flow, resnet.VARIANTS))
+  for field, value, allowed in choices:
+    if value not in allowed:
+      raise ConfigError(f'{field}: must be one of {", ".join(map(repr, allowed))}, got {value!r}')
   checks = [
-      ('model.name', c.model.name in estimator.NETWORKS, f'one of {", ".join(estimator.NETWORKS)}'),
-      ('loss.kind', c.loss.kind in losses.KINDS, f'one of {losses.KINDS}'),
-      ('data.split', d.split in ('paper', 'kfold'), "'paper' or 'kfold'"),
       ('train.batch_size', c.train.batch_size >= 1, '≥ 1'),
       ('train.epochs', c.train.epochs >= 1, '≥ 1'),
       ('optim.learning_rate', c.optim.learning_rate > 0, '> 0'),

@@ -50,7 +50,10 @@ def schedule(config, total_steps: int) -> optax.Schedule:
   warm-up from 0 over optim.warmup_steps, then a cosine decay to 0 at `total_steps`."""
   o = config.optim
   lr = float(o.learning_rate)
-  if o.get('schedule', 'constant') == 'constant':
+  if o.schedule not in experiment.SCHEDULES:
+    raise ConfigError(f'optim.schedule: must be one of {", ".join(map(repr, experiment.SCHEDULES))}, '
+                      f'got {o.schedule!r}')
+  if o.schedule == 'constant':
     return optax.constant_schedule(lr)
   warmup = int(min(o.get('warmup_steps', 0), max(total_steps - 1, 0)))
   return optax.warmup_cosine_decay_schedule(0.0, lr, warmup_steps=warmup,
@@ -132,10 +135,12 @@ def load_backbone_weights(config, params: dict, model_state: dict) -> tuple[dict
   return params, model_state
 
 
-def make_train_step(model, tx: optax.GradientTransformation, config):
+def make_train_step(model, tx: optax.GradientTransformation, config, telemetry: bool = False):
   """`step(state, batch, alpha, beta) -> (state, loss)`, un-jitted (jit it, or vmap then jit it).
 
-  alpha and beta are traced scalars so one compiled step serves a whole α/β grid.
+  alpha and beta are traced scalars so one compiled step serves a whole α/β grid. With `telemetry`
+  the step returns (state, loss, {'grad_norm', 'param_norm'}) too: the global norms of the step's
+  gradient and of the updated parameters.
   """
   kind = config.loss.kind
   model_cfg = config.model
@@ -162,6 +167,8 @@ def make_train_step(model, tx: optax.GradientTransformation, config):
                step=state['step'] + 1)
     if model_state:
       new['model_state'] = dict(new_ms)
+    if telemetry:
+      return new, loss, {'grad_norm': optax.global_norm(grads), 'param_norm': optax.global_norm(new['params'])}
     return new, loss
 
   return step
@@ -307,10 +314,11 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
 
   where = parallel.describe(mesh)
   state = parallel.replicate(state, mesh)
-  step_fn = jax.jit(make_train_step(model, tx, config), donate_argnums=0,
+  step_fn = jax.jit(make_train_step(model, tx, config, telemetry=True), donate_argnums=0,
                     in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh),
                                   parallel.replicated(mesh), parallel.replicated(mesh)),
-                    out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)))
+                    out_shardings=(parallel.replicated(mesh),) * 3)
+  learning_rate = schedule(config, epochs * steps_per_epoch)
   predict_fn = jax.jit(experiment.make_predict(model, config))
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
   patience = config.train.early_stopping_patience
@@ -330,10 +338,12 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
       if int(state['stopped']):
         break
       if total_count is None:  # the first epoch since the last log line
-        t0, total_count = time.time(), [0.0, 0]
+        t0, total_count, grad_norms, train_s = time.time(), [0.0, 0], [], 0.0
+      epoch_start = time.time()
       for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch, rows=rows)[1]:
-        state, loss = step_fn(state, parallel.shard_batch(batch, mesh), alpha, beta)
+        state, loss, telemetry = step_fn(state, parallel.shard_batch(batch, mesh), alpha, beta)
         loss = float(loss)
+        grad_norms.append(float(telemetry['grad_norm']))
         if not math.isfinite(loss):
           last = ckpts.latest_step()
           kept = f'the last good checkpoint is step {last}' if last is not None else 'no checkpoint was written'
@@ -343,13 +353,20 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
         total_count[1] += 1
         bar.update(1)
         bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
+      train_s += time.time() - epoch_start
       state['epoch'] = jnp.int32(epoch + 1)
       if (epoch + 1) % every and epoch + 1 < epochs:
         state = parallel.replicate(state, mesh)
         continue  # validation, checkpoint and log line every `every` epochs and after the last
       since = epoch + 1 - int(state['epoch_logged'])
+      # Telemetry of the steps since the last line: the rate of the last step, the mean gradient norm,
+      # the parameters' norm now, and the training steps per second (data, step and host sync).
       record = {'epoch': epoch + 1, 'step': int(state['step']),
                 'train_loss': total_count[0] / max(total_count[1], 1),
+                'learning_rate': float(learning_rate(max(int(state['step']) - 1, 0))),
+                'grad_norm': float(np.mean(grad_norms)) if grad_norms else float('nan'),
+                'param_norm': float(telemetry['param_norm']) if grad_norms else float('nan'),
+                'steps_per_s': total_count[1] / train_s if train_s > 0 else float('nan'),
                 'devices': where['devices'], 'processes': where['processes']}
       total_count = None
       variables = experiment.variables_of(state)

@@ -4,6 +4,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -53,3 +55,16 @@ def test_a_closed_pipe_ends_a_listing_quietly(tmp_path):
   err = p.stderr.read()
   assert p.wait(timeout=60) == 141 and first.startswith('seq_0000: ')
   assert 'Traceback' not in err and 'BrokenPipe' not in err, err
+
+
+@pytest.mark.parametrize('field,value', [('optim.schedule', 'foo'), ('model.fusion', 'sum'),
+                                         ('model.backbone.variant', 'caffe'), ('data.split', 'random'),
+                                         ('loss.kind', 'huber'), ('data.sim_preset', 'big')])
+def test_an_unknown_choice_is_one_line_naming_the_field_and_its_choices(field, value, tmp_path, capsys):
+  from cforce import train  # pylint: disable=g-import-not-at-top
+  args = ['cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_shape'),
+          '--workdir', str(tmp_path / 'run'), f'--config.{field}={value}']
+  assert train.main(args) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith(f'cforce: error: {field}: must be one of ') and repr(value) in err[0]
+  assert not (tmp_path / 'run').exists()

@@ -71,6 +71,10 @@ def test_run_resume_identical(data_dir, tmp_path):
   log = [json.loads(l) for l in (tmp_path / 'straight' / 'metrics.jsonl').read_text().splitlines()]
   assert [r['epoch'] for r in log] == [1, 2]
   assert log[-1]['train_loss'] < log[0]['train_loss']
+  # Telemetry: the rate of the constant schedule, finite gradient and parameter norms, steps/s.
+  for r in log:
+    assert r['learning_rate'] == pytest.approx(config.optim.learning_rate)
+    assert 0 < r['grad_norm'] < 1e4 and r['param_norm'] > 0 and r['steps_per_s'] > 0
   assert (tmp_path / 'straight' / 'config.json').is_file()
   assert list((tmp_path / 'straight' / 'tensorboard').glob('events.out.tfevents.*'))
 
@@ -90,6 +94,26 @@ def test_run_resume_identical(data_dir, tmp_path):
     np.testing.assert_array_equal(a, b)
   log2 = [json.loads(l) for l in (tmp_path / 'resumed' / 'metrics.jsonl').read_text().splitlines()]
   assert [r['step'] for r in log2] == [r['step'] for r in log]
+
+
+def test_the_gradient_norm_logged_is_the_steps_own():
+  """make_train_step's telemetry: optax's global norm of the very gradient the step applies."""
+  import optax  # pylint: disable=g-import-not-at-top
+  tx = optax.sgd(1.0)
+
+  class Linear:
+    def apply(self, variables, inputs, mask, train, rngs):
+      return inputs['angle'][..., None] * variables['params']['w'] * jnp.ones(2)
+
+  config = ml_collections.ConfigDict({'loss': {'kind': 'mse'}, 'model': {'modalities': (), 'backbone': {'frozen': True}}})
+  step = training.make_train_step(Linear(), tx, config, telemetry=True)
+  params = {'w': jnp.float32(0.5)}
+  state = {'params': params, 'opt_state': tx.init(params), 'step': jnp.int32(0), 'rng': jax.random.key(0)}
+  batch = {'angle': jnp.ones((1, 3)), 'force': jnp.zeros((1, 3, 2)), 'mask': jnp.ones((1, 3), bool)}
+  new, _, telemetry = step(state, batch, jnp.float32(0.0), jnp.float32(1.0))
+  # SGD at rate 1: the update is minus the gradient, so its size is the gradient's norm.
+  assert float(telemetry['grad_norm']) == pytest.approx(abs(float(new['params']['w']) - 0.5), rel=1e-6)
+  assert float(telemetry['param_norm']) == pytest.approx(abs(float(new['params']['w'])), rel=1e-6)
 
 
 def _events(folder):
@@ -180,8 +204,8 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, capsy
           '--config.train.epochs=2', '--allow_changes']
   make_step = training.make_train_step
 
-  def poisoned(model, tx, config):  # the second epoch's loss weights become NaN
-    step = make_step(model, tx, config)
+  def poisoned(model, tx, config, **kwargs):  # the second epoch's loss weights become NaN
+    step = make_step(model, tx, config, **kwargs)
     return lambda state, batch, alpha, beta: step(state, batch, alpha * jnp.nan, beta)
 
   monkeypatch.setattr(training, 'make_train_step', poisoned)
