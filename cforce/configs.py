@@ -39,24 +39,12 @@ import ml_collections
 
 from cforce.models import estimator
 
-# Table III: (loss, learning rate). "MAE+MSLE" is alpha 10, beta 2.75 (§III-G); "MAE" is alpha 0.
-TABLE_III = {
-    'lstm_shape': ('mae', 1e-3),
-    'lstm_flow': ('mae', 1e-3),
-    'lstm_concat': ('mae+msle', 1e-3),
-    'lstm_mfn': ('mae+msle', 1e-4),
-    'gru_shape': ('mae', 1e-4),
-    'gru_flow': ('mae', 1e-4),
-    'gru_concat': ('mae', 1e-4),
-    'transformer_shape': ('mae', 1e-4),
-    'transformer_flow': ('mae', 1e-4),
-    'transformer_concat': ('mae+msle', 1e-4),
-}
-
-
 def base(name: str) -> ml_collections.ConfigDict:
-  """The paper's configuration of Table-III network `name`."""
-  loss, lr = TABLE_III[name]
+  """The paper's configuration of Table-III network `name` (its row of `estimator.TABLE_III`)."""
+  if name not in estimator.TABLE_III:
+    estimator.default_model_config(name)  # the one-line error naming the networks
+  row = estimator.TABLE_III[name]
+  loss, lr = row['loss'], row['lr']
   c = ml_collections.ConfigDict()
   c.seed = 0
 

@@ -43,6 +43,7 @@ from cforce.errors import ConfigError
 from cforce.models import estimator
 from cforce.models import features as features_lib
 from cforce.models import resnet
+from cforce.models import temporal as temporal_lib
 
 Batch = dict[str, np.ndarray]
 State = dict[str, Any]
@@ -72,7 +73,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   # Every enumerated field, with its choices: an unknown value is one line here, before anything runs.
   choices = [
       ('model.name', m.name, estimator.NETWORKS),
-      ('model.temporal', m.temporal, estimator.TEMPORAL),
+      ('model.temporal', m.temporal, tuple(temporal_lib.REGISTRY)),
       ('model.fusion', m.fusion, estimator.FUSIONS),
       ('model.backbone.variant', m.backbone.variant, resnet.VARIANTS),
       ('model.backbone.normalization_shape', m.backbone.normalization_shape, resnet.NORMALIZATIONS),

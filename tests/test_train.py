@@ -248,13 +248,21 @@ def test_unknown_config_key_is_one_line_exit_2(tmp_path):
   assert not (tmp_path / 'w').exists()
 
 
+# The paper's Table III: each network's loss and learning rate.
+PAPER_LOSS_LR = {
+    'lstm_shape': ('mae', 1e-3), 'lstm_flow': ('mae', 1e-3), 'lstm_concat': ('mae+msle', 1e-3),
+    'lstm_mfn': ('mae+msle', 1e-4), 'gru_shape': ('mae', 1e-4), 'gru_flow': ('mae', 1e-4),
+    'gru_concat': ('mae', 1e-4), 'transformer_shape': ('mae', 1e-4), 'transformer_flow': ('mae', 1e-4),
+    'transformer_concat': ('mae+msle', 1e-4),
+}
+
+
 def test_paper_configs_read_like_table_iii():
-  from cforce import configs
   from cforce.models import estimator
   for name in estimator.NETWORKS:
     sys.modules.pop(name, None)
     c = __import__(name).get_config()
-    loss, lr = configs.TABLE_III[name]
+    loss, lr = PAPER_LOSS_LR[name]
     assert c.model.name == name and c.optim.learning_rate == lr
     assert c.loss.kind == 'mae' and c.loss.alpha == (10.0 if loss == 'mae+msle' else 0.0)
     assert c.loss.beta == 2.75 and c.optim.b1 == 0.9 and c.optim.b2 == 0.999

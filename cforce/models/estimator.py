@@ -11,7 +11,8 @@ holds no backbone parameters; `backbone(model_cfg, modality)` is the network tha
 Each stream has its own ResNet: `model.backbone.{depth,variant,width}`, which the flow stream overrides
 with `depth_flow`, `variant_flow`, `width_flow` where set (`backbone_architecture`).
 
-Temporal blocks and fusion:
+Temporal blocks and fusion: `model.temporal` names a block of `cforce.models.temporal` ('lstm', 'gru',
+'transformer', or one registered there), configured by its own sub-config `model.<temporal>`.
   fusion 'none'   one modality; its LSTM/GRU stack or transformer decoder feeds the head.
   fusion 'concat' late fusion: per-step outputs of every modality's temporal block, concatenated.
   fusion 'mfn'    LSTM stacks fused by the Memory Fusion Network (`cforce.models.mfn`); per-step
@@ -80,6 +81,7 @@ import dataclasses
 import math
 from typing import Any, Mapping, Sequence
 
+import flax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -88,9 +90,8 @@ import numpy as np
 
 from cforce.errors import ConfigError
 from cforce.models import mfn as mfn_lib
-from cforce.models import recurrent
 from cforce.models import resnet
-from cforce.models import transformer as transformer_lib
+from cforce.models import temporal as temporal_lib
 from cforce.preprocess import history
 
 Array = jax.Array
@@ -98,24 +99,25 @@ Array = jax.Array
 NETWORKS = ('lstm_shape', 'lstm_flow', 'lstm_concat', 'lstm_mfn', 'gru_shape', 'gru_flow', 'gru_concat',
             'transformer_shape', 'transformer_flow', 'transformer_concat')
 MODALITIES = ('shape', 'flow')
-TEMPORAL = ('lstm', 'gru', 'transformer')
 FUSIONS = ('none', 'concat', 'mfn')
 
-# name -> modalities, temporal, fusion, and the Table III sizes that differ from the schema defaults.
-_TABLE_III: dict[str, dict[str, Any]] = {
-    'lstm_shape': dict(modalities=('shape',), temporal='lstm', fusion='none'),
+# Table III, the one copy: name -> modalities, temporal block, fusion, the sizes that differ from the
+# schema defaults, and the row's loss ("mae+msle" is alpha 10, beta 2.75, §III-G) and learning rate.
+TABLE_III: dict[str, dict[str, Any]] = {
+    'lstm_shape': dict(modalities=('shape',), temporal='lstm', fusion='none', loss='mae', lr=1e-3),
     'lstm_flow': dict(modalities=('flow',), temporal='lstm', fusion='none', flow_dense=2048,
-                      flow_layers=(512, 128, 64), head=(1024,)),
-    'lstm_concat': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='concat'),
-    'lstm_mfn': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='mfn'),
-    'gru_shape': dict(modalities=('shape',), temporal='gru', fusion='none'),
-    'gru_flow': dict(modalities=('flow',), temporal='gru', fusion='none', flow_dense=2048),
+                      flow_layers=(512, 128, 64), head=(1024,), loss='mae', lr=1e-3),
+    'lstm_concat': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='concat', loss='mae+msle', lr=1e-3),
+    'lstm_mfn': dict(modalities=('shape', 'flow'), temporal='lstm', fusion='mfn', loss='mae+msle', lr=1e-4),
+    'gru_shape': dict(modalities=('shape',), temporal='gru', fusion='none', loss='mae', lr=1e-4),
+    'gru_flow': dict(modalities=('flow',), temporal='gru', fusion='none', flow_dense=2048, loss='mae', lr=1e-4),
     'gru_concat': dict(modalities=('shape', 'flow'), temporal='gru', fusion='concat', flow_dense=2048,
-                       shape_layers=(256, 64)),
-    'transformer_shape': dict(modalities=('shape',), temporal='transformer', fusion='none'),
-    'transformer_flow': dict(modalities=('flow',), temporal='transformer', fusion='none', flow_dense=2048),
+                       shape_layers=(256, 64), loss='mae', lr=1e-4),
+    'transformer_shape': dict(modalities=('shape',), temporal='transformer', fusion='none', loss='mae', lr=1e-4),
+    'transformer_flow': dict(modalities=('flow',), temporal='transformer', fusion='none', flow_dense=2048,
+                             loss='mae', lr=1e-4),
     'transformer_concat': dict(modalities=('shape', 'flow'), temporal='transformer', fusion='concat',
-                               flow_dense=2048),
+                               flow_dense=2048, loss='mae+msle', lr=1e-4),
 }
 
 
@@ -124,9 +126,9 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
 
   Raises ConfigError for an unknown name.
   """
-  if name not in _TABLE_III:
+  if name not in TABLE_III:
     raise ConfigError(f'model.name: unknown network {name!r}; expected one of {", ".join(NETWORKS)}')
-  row = _TABLE_III[name]
+  row = TABLE_III[name]
   cfg = ml_collections.ConfigDict()
   cfg.name = name
   cfg.modalities = row['modalities']
@@ -146,9 +148,11 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.geometry_skip = False  # a linear path from the geometric inputs to the output
   cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
   cfg.flow_layers = row.get('flow_layers', (256, 64))
-  # stream_window: past steps a streamed (cforce.stream) transformer attends to, 25.6 s at 10 Hz
-  cfg.transformer = ml_collections.ConfigDict(dict(num_heads=1, mlp_dim=2, num_layers=1, dropout=0.0, causal=True,
-                                                   stream_window=256))
+  # The built-in temporal blocks' own sub-configs (model.transformer.*), with their defaults; a block
+  # registered later brings its own (model.<name>), whose missing fields take its defaults.
+  for name in temporal_lib.BUILT_IN:
+    if temporal_lib.REGISTRY[name].defaults:
+      cfg[name] = ml_collections.ConfigDict(dict(temporal_lib.REGISTRY[name].defaults))
   cfg.mfn = ml_collections.ConfigDict(dict(d_attention=128, d_mem=32, hidden=32, dropout=0.0,
                                            gates_see_memory=True))
   cfg.head = row.get('head', (2048, 1024))
@@ -242,7 +246,9 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
   _check(len(modalities) > 0 and len(set(modalities)) == len(modalities)
          and all(m in MODALITIES for m in modalities), 'modalities',
          f'must be distinct entries of {MODALITIES}, got {modalities}')
-  _check(model_cfg.temporal in TEMPORAL, 'temporal', f'must be one of {TEMPORAL}, got {model_cfg.temporal!r}')
+  block = temporal_lib.get(model_cfg.temporal)
+  options = dict(model_cfg.get(block.name, {}))
+  options = {**block.defaults, **options}
   _check(model_cfg.fusion in FUSIONS, 'fusion', f'must be one of {FUSIONS}, got {model_cfg.fusion!r}')
   if model_cfg.fusion == 'none':
     _check(len(modalities) == 1, 'fusion', f"'none' takes one modality, got {modalities}")
@@ -268,29 +274,20 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
     dense = int(model_cfg[f'{m}_dense'])
     _check(dense > 0, f'{m}_dense', f'must be positive, got {dense}')
     layers = _sizes(model_cfg[f'{m}_layers'], f'{m}_layers')
-    if model_cfg.temporal == 'transformer':
-      d_model = dense + n_geometric * (m == 'shape')
-      heads = int(model_cfg.transformer.num_heads)
-      _check(heads > 0 and d_model % heads == 0, 'transformer.num_heads',
-             f"{heads} heads do not divide the {m} stream's model dimension {d_model}")
-    else:
-      _check(len(layers) > 0, f'{m}_layers', 'needs at least one recurrent layer')
+    if block.uses_layers:
+      _check(len(layers) > 0, f'{m}_layers', f'needs at least one layer of the {block.name} block')
+    if block.check is not None:
+      block.check(options, dense + n_geometric * (m == 'shape'), bool(streaming))
     streams.append(StreamSpec(modality=m, dense=dense, layers=layers, use_angle=use_angle and m == 'shape',
                               use_geometry=use_geometry and m == 'shape',
                               backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
                               backbone_width=net.width, in_channels=net.in_channels))
-  tcfg, mcfg = model_cfg.transformer, model_cfg.mfn
-  if streaming and model_cfg.temporal == 'transformer':
-    _check(bool(tcfg.causal), 'transformer.causal', 'a streamed transformer must be causal: a frame cannot '
-           'attend to frames that have not arrived')
-    _check(int(tcfg.get('stream_window', 256)) >= 1, 'transformer.stream_window', 'must be ≥ 1')
+  mcfg = model_cfg.mfn
   return Estimator(
       streams=tuple(streams), temporal=model_cfg.temporal, fusion=model_cfg.fusion,
       head=_sizes(model_cfg.head, 'head'), dropout=float(model_cfg.dropout),
       train_batch_norm=bool(model_cfg.backbone.train_batch_norm),
-      transformer_layers=int(tcfg.num_layers), transformer_heads=int(tcfg.num_heads),
-      transformer_mlp_dim=int(tcfg.mlp_dim), transformer_dropout=float(tcfg.dropout),
-      transformer_causal=bool(tcfg.causal), transformer_window=int(tcfg.get('stream_window', 256)),
+      temporal_options=flax.core.FrozenDict(options),
       mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
       mfn_hidden=int(mcfg.hidden), mfn_dropout=float(mcfg.dropout),
       mfn_gates_see_memory=bool(mcfg.gates_see_memory), geometry_history=geometry_history,
@@ -306,12 +303,7 @@ class Estimator(nn.Module):
   head: tuple[int, ...]
   dropout: float = 0.0
   train_batch_norm: bool = False
-  transformer_layers: int = 1
-  transformer_heads: int = 1
-  transformer_mlp_dim: int = 2
-  transformer_dropout: float = 0.0
-  transformer_causal: bool = True
-  transformer_window: int = 256
+  temporal_options: Mapping[str, Any] = flax.core.FrozenDict()  # the block's sub-config (model.<temporal>)
   mfn_d_attention: int = 128
   mfn_d_mem: int = 32
   mfn_hidden: int = 32
@@ -381,14 +373,9 @@ class Estimator(nn.Module):
 
   def _temporal(self, spec: StreamSpec, x: Array, mask: Array, train: bool) -> Array:
     """(B, T, D) -> per-step output of the modality's temporal block."""
-    name = f'{spec.modality}_{self.temporal}'
-    if self.temporal == 'transformer':
-      return transformer_lib.TransformerDecoder(
-          num_layers=self.transformer_layers, num_heads=self.transformer_heads, mlp_dim=self.transformer_mlp_dim,
-          dropout=self.transformer_dropout, causal=self.transformer_causal, streaming=self.streaming,
-          window=self.transformer_window, name=name)(x, mask, train)
-    y, _ = recurrent.RecurrentStack(self.temporal, spec.layers, streaming=self.streaming, name=name)(x, mask)
-    return y
+    block = temporal_lib.get(self.temporal).build(spec.layers, self.temporal_options, streaming=self.streaming,
+                                            name=f'{spec.modality}_{self.temporal}')
+    return block(x, mask, train)
 
   @nn.compact
   def __call__(self, inputs: Mapping[str, Array], mask: Array, train: bool = False) -> Array:
