@@ -187,6 +187,11 @@ class _NoWriter:
     pass
 
 
+# The fields of a metrics line that measure the machine, not the run: they differ between a run and its
+# rerun or resumption, and only they may.
+WALL_CLOCK_FIELDS = ('time_s', 'steps_per_s')
+
+
 def _log(workdir: pathlib.Path, writer, record: dict) -> None:
   with open(workdir / 'metrics.jsonl', 'a') as f:
     f.write(to_json(record) + '\n')

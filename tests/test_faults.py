@@ -46,7 +46,7 @@ def _config(data_dir, epochs=EPOCHS):
 
 def _log(run):
   """metrics.jsonl without the wall times, which differ between runs."""
-  return [{k: v for k, v in json.loads(l).items() if k != 'time_s'}
+  return [{k: v for k, v in json.loads(l).items() if k not in training.WALL_CLOCK_FIELDS}
           for l in (run / 'metrics.jsonl').read_text().splitlines()]
 
 
