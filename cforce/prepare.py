@@ -169,11 +169,10 @@ def compute_example(rec: recording_lib.Recording, params: Mapping[str, Any],
   names = stages_lib.names_of(params)
   ctx = stages_lib.Context(params=params, first_frame=rec.frames[0], meta=rec.meta, background=rec.background,
                            name=rec.name)
-  on_frame = None
-  if progress is not None:
-    def on_frame(stage):
-      if stage == "flow":
-        progress.update(1)
+  def on_frame(stage):
+    if stage == "flow" and progress is not None:
+      progress.update(1)
+
   outputs = stages_lib.run_sequence(names, ctx, rec.frames, on_frame)
   specs = stages_lib.feature_specs(names)
   example = {k: np.asarray(outputs[k], spec.dtype) for k, spec in specs.items()}

@@ -1,6 +1,6 @@
 """cforce.preprocess.stages: the frame pipeline declared once. A stage defined and registered here,
 and nowhere else, is written by cforce.prepare and yields the same values frame by frame in
-cforce.stream."""
+cforce.streaming (the library of cforce.stream)."""
 
 import dataclasses
 import math
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cforce import prepare as prep
-from cforce import stream
+from cforce import streaming
 from cforce.data import dataset
 from cforce.data.recording import load_recording, write_recording
 from cforce.errors import ConfigError
@@ -85,15 +85,15 @@ def test_stream_yields_the_prepared_values_frame_by_frame(prepared):
   """The stream runs the same declaration: its per-frame outputs equal the dataset's, bit for bit."""
   params = dataset.dataset_info(prepared / "ds")["params"]
   config = ml_collections.ConfigDict({"model": {"modalities": ("shape",)}})
-  run = stream.Run(workdir=prepared, config=config, params=params, model=None, variables={}, carry0=None,
+  run = streaming.Run(workdir=prepared, config=config, params=params, model=None, variables={}, carry0=None,
                    checkpoint_step=0, backbones={},
                    network_step=lambda v, c, b: (np.zeros((1, 1, 2), np.float32), c))
   for ex in dataset.read_all(prepared / "ds"):
     rec = load_recording(prepared / "raw" / ex["name"])
-    state = stream.init(run, rec.frames[0], rec.meta, background=rec.background, name=rec.name, extra=(TOY,))
+    state = streaming.init(run, rec.frames[0], rec.meta, background=rec.background, name=rec.name, extra=(TOY,))
     assert TOY in state["stages"] and "flow" not in state["stages"]  # only what is asked for
     for t, frame in enumerate(rec.frames):
-      state, _ = stream.step(run, state, frame)
+      state, _ = streaming.step(run, state, frame)
       np.testing.assert_array_equal(np.asarray(state["outputs"][TOY]), ex[TOY][t])
       np.testing.assert_array_equal(np.asarray(state["outputs"]["shape"]), ex["shape"][t])
 

@@ -117,6 +117,7 @@ import sys  # noqa: E402
 
 from cforce import evaluation  # noqa: E402
 from cforce import stream  # noqa: E402
+from cforce import streaming  # noqa: E402
 from cforce import training  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -165,7 +166,7 @@ def _offline(run, name):
 @pytest.mark.parametrize('network', ['lstm_mfn', 'gru_concat'])
 def test_streaming_a_recording_equals_evaluate(recordings, runs, tmp_path, network):
   run, metrics = runs[network]
-  assert (run / stream.PREPROCESS_FILE).is_file()
+  assert (run / streaming.PREPROCESS_FILE).is_file()
   for name in metrics['sequences']:
     got = _streamed(run, recordings / 'raw' / name, tmp_path / f'{name}.csv')
     want = _offline(run, name)
@@ -184,11 +185,11 @@ def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
   assert 'camera 9: cannot be opened' in capsys.readouterr().err
   assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9']) == 2
   assert 'rig geometry' in capsys.readouterr().err
-  loaded = stream.load_run(run, 'latest')
+  loaded = streaming.load_run(run, 'latest')
   frame = np.zeros((48, 64, 3), np.uint8)
-  state = stream.init(loaded, frame, {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1})
-  with pytest.raises(stream.RecordingError, match='the stream started with'):
-    stream.step(loaded, state, np.zeros((40, 64, 3), np.uint8))
+  state = streaming.init(loaded, frame, {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1})
+  with pytest.raises(streaming.RecordingError, match='the stream started with'):
+    streaming.step(loaded, state, np.zeros((40, 64, 3), np.uint8))
 
 
 def test_annotated_video_and_plot(recordings, runs, tmp_path, monkeypatch, capsys):

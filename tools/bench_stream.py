@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from cforce import experiment
-from cforce import stream
+from cforce import streaming
 from cforce.data import recording
 from cforce.errors import cli_main
 from cforce.preprocess import flow_encoding, known_flow, tvl1
@@ -65,19 +65,19 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--repeat', type=int, default=3)
   args = parser.parse_args(sys.argv[1:] if argv is None else argv[1:])
   experiment.enable_compilation_cache()
-  run = stream.load_run(args.workdir, args.checkpoint)
+  run = streaming.load_run(args.workdir, args.checkpoint)
   rec = recording.load_recording(pathlib.Path(args.recording))
-  per_frame: dict[str, list[float]] = {k: [] for k in stream.STAGES + ('total',)}
+  per_frame: dict[str, list[float]] = {k: [] for k in streaming.STAGES + ('total',)}
   for rep in range(max(2, args.repeat)):
-    state = stream.init(run, rec.frames[0], rec.meta, background=rec.background, name=rec.name)
+    state = streaming.init(run, rec.frames[0], rec.meta, background=rec.background, name=rec.name)
     for frame in rec.frames:
       timings: dict[str, float] = {}
       t0 = time.perf_counter()
-      state, _ = stream.step(run, state, frame, timings)
+      state, _ = streaming.step(run, state, frame, timings)
       total = time.perf_counter() - t0
       if rep == 0:
         continue  # compilation
-      for k in stream.STAGES:
+      for k in streaming.STAGES:
         per_frame[k].append(timings.get(k, 0.0))
       per_frame['total'].append(total)
   cfg, p = run.config, run.params
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         f'{p["flow_stack"]}, TV-L1 at flow_scale {p["flow_scale"]} of {w}×{h}; {jax.devices()[0].device_kind}, '
         f'{len(per_frame["total"])} frames after compilation')
   print('| stage | median (ms) | p95 (ms) |\n|---|---|---|')
-  for k in stream.STAGES + ('total',):
+  for k in streaming.STAGES + ('total',):
     v = np.asarray(per_frame[k]) * 1e3
     print(f'| {k} | {np.median(v):.1f} | {np.percentile(v, 95):.1f} |')
   med = float(np.median(per_frame['total']))
