@@ -32,6 +32,7 @@ import ml_collections
 import numpy as np
 
 from cforce import checkpoint as ckpt_lib
+from cforce import cli
 from cforce import losses
 from cforce import metrics as metrics_lib
 from cforce import prepare as prepare_lib
@@ -294,10 +295,12 @@ def parse_tool_args(parser: argparse.ArgumentParser, argv: Sequence[str]) -> tup
     raise ConfigError(f'{parser.prog}: {message}')
 
   parser.error = error
+  dashed = cli.underscore_spellings(parser)
   args, rest = parser.parse_known_args(list(argv))
   bad = [a for a in rest if not a.startswith('--config.')]
   if bad:
     raise ConfigError(f'{bad[0]}: unknown flag (see --help)')
+  cli.note_dashed(argv, dashed)
   return args, rest
 
 

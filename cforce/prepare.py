@@ -1,4 +1,4 @@
-"""`python -m cforce.prepare --raw DIR --out DIR`: recordings -> the prepared TFDS dataset.
+"""`python -m cforce.prepare --raw DIR --out DIR [--image_size N ...]`: recordings -> the prepared TFDS dataset.
 
 For every recording under --raw (cforce.data.recording.list_recordings), per frame t:
   * shape: ViBe foreground (cforce.preprocess.vibe, initialised from the recording's background plate
@@ -20,7 +20,7 @@ resolution. Every stage is jit-compiled once per frame size and runs frame by fr
 pair), dispatched asynchronously; the flow runs in a second thread beside ViBe, the shape images and
 the tip angles (the stages' groups). tools/profile_prepare.py times each stage.
 
-Beam: with `beam` (`--beam`, pipeline options passed through `--beam-options`) the per-recording work
+Beam: with `beam` (`--beam`, pipeline options passed through `--beam_options`) the per-recording work
 runs as an Apache Beam pipeline, one element per recording, and TFDS's Beam writer shards the
 dataset, on the runner the options name: by default the DirectRunner with one worker process per CPU
 core. The cache, the identity check and the dataset written are the same as without Beam.
@@ -29,12 +29,11 @@ Reruns: each recording's example is cached in <out>/cache/<name>-<key>.npz, the 
 recording's bytes and every parameter, so an interrupted run resumes where it stopped; a finished
 dataset whose metadata shows the same parameters and recordings is left alone. The dataset is built in
 a hidden temp folder and renamed into place at the end, so an interrupted run never leaves one that
-looks complete. The cache may be deleted at any time (--drop-cache deletes it after a build).
+looks complete. The cache may be deleted at any time (--drop_cache deletes it after a build).
 """
 
 from __future__ import annotations
 
-import argparse
 import ast
 import contextlib
 import hashlib
@@ -48,10 +47,12 @@ import tempfile
 import time
 from typing import Any, Iterator, Mapping, Sequence
 
+from absl import flags
 import numpy as np
 import tqdm
 
 import cforce
+from cforce import cli
 from cforce import lock
 from cforce.data import dataset
 from cforce.data import recording as recording_lib
@@ -283,7 +284,7 @@ def beam_options(spec: str) -> Any:
     everything = options.get_all_options(retain_unknown_options=True)
   unknown = sorted(k for k in everything if k not in known)
   if unknown:
-    raise ConfigError(f"--beam-options: unknown Beam pipeline option(s) {', '.join(unknown)}")
+    raise ConfigError(f"--beam_options: unknown Beam pipeline option(s) {', '.join(unknown)}")
   return options
 
 
@@ -472,46 +473,47 @@ def _key_values(items: list[str] | None, flag: str) -> dict[str, Any]:
   return out
 
 
+def _flags() -> flags.FlagValues:
+  fv = flags.FlagValues()
+  flags.DEFINE_string("raw", None, "folder of recording folders", flag_values=fv)
+  flags.DEFINE_string("out", None, "dataset folder (TFDS data_dir)", flag_values=fv)
+  flags.DEFINE_integer("image_size", 224, "S of the S x S images", flag_values=fv)
+  flags.DEFINE_integer("flow_stack", 1, "L flow steps per input, stacked at read time", flag_values=fv)
+  flags.DEFINE_float("flow_bound", flow_encoding.DEFAULT_BOUND, "flow clip bound, px of the crop", flag_values=fv)
+  flags.DEFINE_float("flow_scale", 1.0, "run TV-L1 on frames resized by this factor, e.g. 0.5 (1.0 = full res)",
+                     flag_values=fv)
+  flags.DEFINE_integer("seed", 0, "ViBe seed", flag_values=fv)
+  for group in ("vibe", "tvl1", "tip_angle", "shape"):
+    flags.DEFINE_multi_string(group, [], f"override a {group} parameter, KEY=VALUE (repeatable)", flag_values=fv)
+  flags.DEFINE_boolean("force", False, "rebuild even if up to date", flag_values=fv)
+  flags.DEFINE_boolean("skip_bad", False, "leave out (and list) folders that are not valid recordings instead "
+                       "of stopping", flag_values=fv)
+  flags.DEFINE_boolean("drop_cache", False, "delete the per-recording cache after a successful build",
+                       flag_values=fv)
+  flags.DEFINE_boolean("progress", True, "show progress bars", flag_values=fv)
+  flags.DEFINE_boolean("beam", False, "run the work as an Apache Beam pipeline (default: DirectRunner, one "
+                       "worker process per core)", flag_values=fv)
+  flags.DEFINE_string("beam_options", None, "Beam pipeline options, comma-separated, e.g. direct_num_workers=2 "
+                      "or runner=FlinkRunner,flink_master=HOST:8081 (implies --beam)", flag_values=fv)
+  return fv
+
+
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(
-      prog="python -m cforce.prepare",
-      description="Compute shape images, TV-L1 flow and tip angles of recordings into a TFDS dataset.")
-  parser.add_argument("--raw", required=True, help="folder of recording folders")
-  parser.add_argument("--out", required=True, help="dataset folder (TFDS data_dir)")
-  parser.add_argument("--image-size", type=int, default=224, help="S of the S x S images (224)")
-  parser.add_argument("--flow-stack", type=int, default=1,
-                      help="L flow steps per input, stacked at read time (1)")
-  parser.add_argument("--flow-bound", type=float, default=flow_encoding.DEFAULT_BOUND,
-                      help="flow clip bound, px of the crop (%(default)s)")
-  parser.add_argument("--flow-scale", type=float, default=1.0,
-                      help="run TV-L1 on frames resized by this factor, e.g. 0.5 (1.0 = full res)")
-  parser.add_argument("--seed", type=int, default=0, help="ViBe seed (0)")
-  for group in ("vibe", "tvl1", "tip-angle", "shape"):
-    parser.add_argument(f"--{group}", action="append", metavar="KEY=VALUE",
-                        help=f"override a {group} parameter (repeatable)")
-  parser.add_argument("--force", action="store_true", help="rebuild even if up to date")
-  parser.add_argument("--skip-bad", action="store_true",
-                      help="leave out (and list) folders that are not valid recordings instead of stopping")
-  parser.add_argument("--drop-cache", action="store_true",
-                      help="delete the per-recording cache after a successful build")
-  parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
-  parser.add_argument("--beam", action="store_true",
-                      help="run the work as an Apache Beam pipeline (default: DirectRunner, one "
-                           "worker process per core)")
-  parser.add_argument("--beam-options", metavar="KEY=VALUE,...",
-                      help="Beam pipeline options, comma-separated, e.g. direct_num_workers=2 or "
-                           "runner=FlinkRunner,flink_master=HOST:8081 (implies --beam)")
-  args = parser.parse_args(argv)
-  beam = args.beam_options if args.beam_options is not None else ("" if args.beam else None)
+  """argv: the flags (without the program name); None reads sys.argv."""
+  argv = sys.argv[1:] if argv is None else list(argv)
+  fv = cli.parse(["python -m cforce.prepare", *argv], _flags(),
+                 "python -m cforce.prepare --raw DIR --out DIR [--image_size N] [--flow_stack L] "
+                 "[--flow_scale F] [--flow_bound PX] [--tvl1 K=V ...] [--vibe K=V ...] [--beam]")
+  cli.require(fv, "raw", "out")
+  beam = fv.beam_options if fv.beam_options is not None else ("" if fv.beam else None)
   start = time.perf_counter()
-  out = prepare(args.raw, args.out, image_size=args.image_size, flow_stack=args.flow_stack,
-                flow_bound=args.flow_bound, flow_scale=args.flow_scale, seed=args.seed,
-                vibe_params=_key_values(args.vibe, "--vibe"),
-                tvl1_params=_key_values(args.tvl1, "--tvl1"),
-                tip_angle_params=_key_values(args.tip_angle, "--tip-angle"),
-                shape_params=_key_values(args.shape, "--shape"), keep_cache=not args.drop_cache,
-                force=args.force, progress=not args.no_progress, skip_bad=args.skip_bad,
-                beam=beam)
+  out = prepare(fv.raw, fv.out, image_size=fv.image_size, flow_stack=fv.flow_stack,
+                flow_bound=fv.flow_bound, flow_scale=fv.flow_scale, seed=fv.seed,
+                vibe_params=_key_values(fv.vibe, "--vibe"),
+                tvl1_params=_key_values(fv.tvl1, "--tvl1"),
+                tip_angle_params=_key_values(fv.tip_angle, "--tip_angle"),
+                shape_params=_key_values(fv.shape, "--shape"), keep_cache=not fv.drop_cache,
+                force=fv.force, progress=fv.progress, skip_bad=fv.skip_bad, beam=beam)
   info = dataset.dataset_info(out)
   print(f"dataset {dataset.version_dir(out)}: {info['num_sequences']} sequences, "
         f"{info['num_frames']} frames, S={info['image_size']} "

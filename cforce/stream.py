@@ -1,5 +1,5 @@
 """Live force estimation, one frame at a time: `python -m cforce.stream --workdir RUN (--recording DIR |
---video FILE | --camera INDEX) [--out forces.csv] [--video-out annotated.mp4] [--plot]`.
+--video FILE | --camera INDEX) [--out forces.csv] [--video_out annotated.mp4] [--plot]`.
 
 The command around the library `cforce.streaming` (load_run, init, step, stream_frames): frame
 sources (a recording folder, a video file, a camera), the annotated video, the live plot and the CSV.
@@ -10,7 +10,6 @@ frame of another size than the first, a run without a checkpoint: one line, exit
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -20,8 +19,10 @@ import tempfile
 import time
 from typing import Any, Iterator
 
+from absl import flags
 import numpy as np
 
+from cforce import cli
 from cforce import experiment
 from cforce import streaming
 from cforce.data import recording as recording_lib
@@ -74,7 +75,7 @@ def _meta_from_args(args) -> dict[str, Any]:
   missing = [k for k in ('tissue_angle_deg', 'mm_per_px') if k not in meta]
   if missing:
     raise ConfigError(f'--video/--camera need the rig geometry: give --meta meta.json or '
-                      f'--{missing[0].replace("_deg", "").replace("_", "-")}')
+                      f'--{missing[0].replace("_deg", "")}')
   return meta
 
 
@@ -130,22 +131,33 @@ def _live_plot(every: int = 5, history_s: float = 20.0):
   return plot
 
 
+def _flags() -> flags.FlagValues:
+  fv = flags.FlagValues()
+  flags.DEFINE_string('workdir', None, 'run directory of cforce.train', flag_values=fv)
+  flags.DEFINE_string('checkpoint', 'best', "'best', 'latest' or a step number", flag_values=fv)
+  flags.DEFINE_string('recording', None, 'a recording folder (cforce.data.recording format)', flag_values=fv)
+  flags.DEFINE_string('video', None, 'a video file OpenCV reads', flag_values=fv)
+  flags.DEFINE_integer('camera', None, 'a camera index OpenCV opens', flag_values=fv)
+  flags.DEFINE_string('meta', None, 'meta.json with tissue_angle_deg and mm_per_px (video/camera)', flag_values=fv)
+  flags.DEFINE_float('tissue_angle', None, 'tissue_angle_deg (video/camera)', flag_values=fv)
+  flags.DEFINE_float('mm_per_px', None, 'mm_per_px (video/camera)', flag_values=fv)
+  flags.DEFINE_string('out', None, 'CSV of frame,t,fx,fz,latency_s (default: stdout)', flag_values=fv)
+  flags.DEFINE_string('video_out', None, 'annotated output video (.mp4)', flag_values=fv)
+  flags.DEFINE_boolean('plot', False, 'a live plot window of Fx, Fz (needs a display)', flag_values=fv)
+  return fv
+
+
 @cli_main
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog='python -m cforce.stream', description=__doc__.split('\n\n')[0])
-  parser.add_argument('--workdir', required=True, help='run directory of cforce.train')
-  parser.add_argument('--checkpoint', default='best', help="'best', 'latest' or a step number")
-  src = parser.add_mutually_exclusive_group(required=True)
-  src.add_argument('--recording', help='a recording folder (cforce.data.recording format)')
-  src.add_argument('--video', help='a video file OpenCV reads')
-  src.add_argument('--camera', type=int, help='a camera index OpenCV opens')
-  parser.add_argument('--meta', help='meta.json with tissue_angle_deg and mm_per_px (video/camera)')
-  parser.add_argument('--tissue-angle', type=float, help='tissue_angle_deg (video/camera)')
-  parser.add_argument('--mm-per-px', type=float, help='mm_per_px (video/camera)')
-  parser.add_argument('--out', help='CSV of frame,t,fx,fz,latency_s (default: stdout)')
-  parser.add_argument('--video-out', help='annotated output video (.mp4)')
-  parser.add_argument('--plot', action='store_true', help='a live plot window of Fx, Fz (needs a display)')
-  args = parser.parse_args(sys.argv[1:] if argv is None else argv[1:])
+  """argv: program name first, then the flags; None reads sys.argv."""
+  args = cli.parse(sys.argv if argv is None else argv, _flags(),
+                   'python -m cforce.stream --workdir RUN (--recording DIR | --video FILE | --camera INDEX) '
+                   '[--out forces.csv] [--video_out annotated.mp4] [--plot]')
+  cli.require(args, 'workdir')
+  sources = [n for n in ('recording', 'video', 'camera') if args[n].value is not None]
+  if len(sources) != 1:
+    raise ConfigError('--recording, --video, --camera: give exactly one frame source'
+                      + (f' (got {", ".join("--" + n for n in sources)})' if sources else ''))
   try:
     checkpoint: str | int = int(args.checkpoint)
   except ValueError:
@@ -164,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     if has_display():
       plot = _live_plot()
     else:
-      print('cforce: no display here: --plot ignored (the CSV and --video-out still work)', file=sys.stderr)
+      print('cforce: no display here: --plot ignored (the CSV and --video_out still work)', file=sys.stderr)
   out_path = pathlib.Path(args.out) if args.out else None
   tmp = None
   try:

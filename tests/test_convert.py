@@ -178,7 +178,7 @@ def test_cli_writes_checkpoint_that_loads(keras_refs, tmp_path, capsys):
   assert not (tmp_path / "bad").exists()
   flow = tmp_path / "flow"
   assert cli.main(["--source", "keras", "--weights", str(refs[50]["files"]["legacy"]), "--out", str(flow),
-                   "--depth", "50", "--in-channels", "20"]) == 0
+                   "--depth", "50", "--in_channels", "20"]) == 0
   assert convert.load_converted(flow)["params"]["conv1"]["kernel"].shape == (7, 7, 20, 64)
 
 

@@ -198,7 +198,7 @@ def test_bad_recording_stops_before_any_work(raw, tmp_path, monkeypatch):
 
   res = subprocess.run(
       [sys.executable, "-m", "cforce.prepare", "--raw", str(bad_raw), "--out", str(tmp_path / "ds"),
-       "--image-size", str(S), "--no-progress"],
+       "--image_size", str(S), "--noprogress"],
       capture_output=True, text=True, timeout=120, cwd=pathlib.Path(__file__).parents[1])
   assert res.returncode == 2, res.stderr
   lines = res.stderr.strip().splitlines()
@@ -208,7 +208,7 @@ def test_bad_recording_stops_before_any_work(raw, tmp_path, monkeypatch):
 
 def test_every_folder_is_used_or_reported(raw, tmp_path, capsys):
   """A folder without meta.json beside good recordings stops the build (it used to shrink the dataset
-  silently); --skip-bad leaves it and an invalid recording out, and lists both."""
+  silently); --skip_bad leaves it and an invalid recording out, and lists both."""
   mixed = tmp_path / "raw"
   for name in ("seq_a", "seq_b", "seq_c"):
     src = raw / ("seq_a" if name == "seq_c" else name)
@@ -232,7 +232,7 @@ def test_every_folder_is_used_or_reported(raw, tmp_path, capsys):
 
 def test_unknown_parameter_is_a_config_error(raw, tmp_path, capsys):
   rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"), "--tvl1", "warpz=3",
-                            "--no-progress"])
+                            "--noprogress"])
   err = capsys.readouterr().err.strip().splitlines()
   assert rc == 2 and len(err) == 1 and "warpz" in err[0]
   assert not (tmp_path / "ds").exists()
@@ -321,7 +321,7 @@ def test_beam_pipeline_writes_the_same_dataset(raw, prepared, monkeypatch, tmp_p
 def test_unknown_beam_option_is_one_line(raw, tmp_path, capsys):
   pytest.importorskip("apache_beam")
   rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"),
-                            "--beam-options", "direct_num_wrkers=2", "--no-progress"])
+                            "--beam_options", "direct_num_wrkers=2", "--noprogress"])
   err = capsys.readouterr().err.strip().splitlines()
   assert rc == 2 and len(err) == 1 and "direct_num_wrkers" in err[0], err
   assert not (tmp_path / "ds").exists()

@@ -60,10 +60,10 @@ def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path, s
     (tmp_path / 'data' / kind).mkdir(parents=True)
     (tmp_path / 'data' / kind / name).symlink_to(simulated_small / kind)
   cmd = [sys.executable, str(ROOT / 'tools' / 'reproduce_table4.py'), '--out', str(tmp_path / 'docs'),
-         '--workdir', str(tmp_path / 'runs'), '--data-root', str(tmp_path / 'data'),
+         '--workdir', str(tmp_path / 'runs'), '--data_root', str(tmp_path / 'data'),
          '--config', str(ROOT / 'experiments' / 'tiny.py'), '--networks', 'lstm_concat,lstm_mfn',
-         '--seed', '4', '--num-sequences', '5', '--folds', '2', '--curve', '2', '--curve-sequences', '5',
-         '--curve-folds', '1', '--config.data.sim_preset=small', '--config.data.flow_scale=0.125',
+         '--seed', '4', '--num_sequences', '5', '--folds', '2', '--curve', '2', '--curve_sequences', '5',
+         '--curve_folds', '1', '--config.data.sim_preset=small', '--config.data.flow_scale=0.125',
          '--config.train.epochs=1',
          '--config.data.pad_multiple=48']  # one padded length: one compile per network, shared by the folds
   p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=400)

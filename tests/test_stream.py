@@ -180,8 +180,8 @@ def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
   assert stream.main(['cforce.stream', '--workdir', str(tmp_path / 'empty'), '--recording', str(rec)]) == 2
   assert 'no saved config' in capsys.readouterr().err
   run, _ = runs['lstm_mfn']
-  assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9', '--tissue-angle', '-20',
-                      '--mm-per-px', '0.1']) == 2
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9', '--tissue_angle', '-20',
+                      '--mm_per_px', '0.1']) == 2
   assert 'camera 9: cannot be opened' in capsys.readouterr().err
   assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9']) == 2
   assert 'rig geometry' in capsys.readouterr().err
@@ -201,7 +201,7 @@ def test_annotated_video_and_plot(recordings, runs, tmp_path, monkeypatch, capsy
   rec = recordings / 'raw' / 'seq_0001'
   video = tmp_path / 'annotated.mp4'
   assert stream.main(['cforce.stream', '--workdir', str(run), '--checkpoint', 'latest', '--recording',
-                      str(rec), '--out', str(tmp_path / 'f.csv'), '--video-out', str(video), '--plot']) == 0
+                      str(rec), '--out', str(tmp_path / 'f.csv'), '--video_out', str(video), '--plot']) == 0
   assert 'no display here' in capsys.readouterr().err
   cap = cv2.VideoCapture(str(video))
   frames = 0

@@ -1,6 +1,6 @@
 """Frames per second of `cforce.prepare`: in one process, and as a Beam pipeline with 1 and 2 workers.
 
-  .venv/bin/python tools/bench_prepare_beam.py [--sequences 6] [--flow-scale 0.5] [--workers 1,2]
+  .venv/bin/python tools/bench_prepare_beam.py [--sequences 6] [--flow_scale 0.5] [--workers 1,2]
 
 Simulates 640×480 recordings (the `small` preset, --seed), then builds the same dataset three ways,
 each into a fresh folder with no cache: `prepare(...)` in this process (the peer), and
@@ -13,6 +13,7 @@ the preprocessing once in each of them; the ratio column is local time / that ru
 from __future__ import annotations
 
 import argparse
+import sys
 import pathlib
 import shutil
 import tempfile
@@ -20,6 +21,7 @@ import time
 
 import numpy as np
 
+from cforce import cli
 from cforce import prepare as prep
 from cforce.data import dataset, sim
 
@@ -41,7 +43,7 @@ def main() -> None:
   parser.add_argument("--image-size", type=int, default=224, help="S (224)")
   parser.add_argument("--workers", default="1,2", help="Beam worker counts, comma-separated (1,2)")
   parser.add_argument("--workdir", help="keep the data here (default: a temp folder, removed)")
-  args = parser.parse_args()
+  args = cli.parse_args(parser, sys.argv[1:])
 
   root = pathlib.Path(args.workdir or tempfile.mkdtemp(prefix="cforce-bench-beam-"))
   try:

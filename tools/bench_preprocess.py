@@ -15,6 +15,7 @@ compared with each other.
 from __future__ import annotations
 
 import argparse
+import sys
 import dataclasses
 import os
 import statistics
@@ -26,6 +27,7 @@ import cv2
 import jax
 import numpy as np
 
+from cforce import cli
 from cforce.preprocess import tvl1
 from cforce.preprocess.known_flow import end_point_error, known_flow_pair
 
@@ -267,7 +269,7 @@ def main(argv=None) -> None:
   parser.add_argument('--sim-frames', type=int, default=30, help='frames of the simulated sequence (vibe, tip_angle)')
   parser.add_argument('--sim-seed', type=int, default=11, help='seed of the simulated sequence')
   parser.add_argument('--stages', default=','.join(STAGES), help='comma-separated subset of ' + ','.join(STAGES))
-  args = parser.parse_args(argv)
+  args = cli.parse_args(parser, sys.argv[1:] if argv is None else argv)
   print(f'{args.width}x{args.height}, {args.repeats} repeats, jax {jax.__version__} on '
         f'{jax.devices()[0].platform}, {os.cpu_count()} CPUs, cv2 {cv2.__version__}')
   rows = []

@@ -26,6 +26,7 @@ import time
 import jax
 import numpy as np
 
+from cforce import cli
 from cforce import experiment
 from cforce import streaming
 from cforce.data import recording
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--recording', required=True)
   parser.add_argument('--checkpoint', default='best')
   parser.add_argument('--repeat', type=int, default=3)
-  args = parser.parse_args(sys.argv[1:] if argv is None else argv[1:])
+  args = cli.parse_args(parser, sys.argv[1:] if argv is None else argv[1:])
   experiment.enable_compilation_cache()
   run = streaming.load_run(args.workdir, args.checkpoint)
   rec = recording.load_recording(pathlib.Path(args.recording))

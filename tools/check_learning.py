@@ -1,10 +1,10 @@
 """Does a network learn? Cross-validated test MAE beside the median and ridge baselines, on a fresh
 simulated dataset.
 
-  python tools/check_learning.py --config experiments/demo.py --seed 21 [--num-sequences 32]
+  python tools/check_learning.py --config experiments/demo.py --seed 21 [--num_sequences 32]
       [--folds 4] [--workdir runs/check] [--config.FIELD=VALUE ...]
 
-Simulates `--num-sequences` sequences of the config's preset at `--seed` (use seeds the config was not
+Simulates `--num_sequences` sequences of the config's preset at `--seed` (use seeds the config was not
 tuned on), prepares them with the config's data settings, trains every fold of sequence-grouped k-fold
 CV and prints, per fold and as mean ± std, the network's test MAE, the median and ridge baselines' on
 the same frames, and the ratios. Exits 1 when the network does not beat the median on average.

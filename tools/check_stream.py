@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from cforce import cli
 from cforce import evaluation
 from cforce import experiment
 from cforce import prepare
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument('--networks', default=','.join(estimator.NETWORKS))
   p.add_argument('--backbones', default=','.join(BACKBONES))
   p.add_argument('--tolerance', type=float, default=1e-4)
-  args = p.parse_args(argv[1:])
+  args = cli.parse_args(p, argv[1:])
   networks = [n for n in args.networks.split(',') if n]
   backbones = [b for b in args.backbones.split(',') if b]
   for n in networks:

@@ -4,10 +4,10 @@
   python tools/convert_resnet.py --source keras --weights resnet101_weights_tf_dim_ordering_tf_kernels_notop.h5 \
       --out weights/resnet101_imagenet
   python tools/convert_resnet.py --source torchvision --weights motion_resnet101.safetensors \
-      --out weights/resnet101_ucf101_flow --in-channels 20
+      --out weights/resnet101_ucf101_flow --in_channels 20
 
 The output folder (variables.npz + meta.json, see cforce.models.convert) is what a config's
-model.backbone.weights names. --in-channels N inflates a 3-channel stem to N channels by averaging
+model.backbone.weights names. --in_channels N inflates a 3-channel stem to N channels by averaging
 its RGB filters (cross-modality initialisation); a stem that already has N channels is kept as is.
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cforce import cli
 from cforce.errors import CheckpointError, cli_main
 from cforce.models import convert
 
@@ -34,7 +35,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
   p.add_argument("--non-strict", action="store_true",
                  help="write the checkpoint even if keys are unexpected (missing keys always fail)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-  return p.parse_args(argv)
+  return cli.parse_args(p, sys.argv[1:] if argv is None else argv)
 
 
 @cli_main

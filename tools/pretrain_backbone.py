@@ -3,13 +3,13 @@
 that nobody has to download.
 
   python tools/pretrain_backbone.py --config experiments/small.py --modality shape \
-      --out weights/sim-shape [--seed 101] [--num-sequences 64] [--steps 1500] [--batch 64]
+      --out weights/sim-shape [--seed 101] [--num_sequences 64] [--steps 1500] [--batch 64]
       [--config.FIELD=VALUE ...]
   python -m cforce.train --config experiments/small.py --workdir runs/x \
       --config.model.backbone.weights=weights/sim-shape --config.model.backbone.weights_flow=weights/sim-flow
 
 The config names the backbone (`model.backbone.depth`, `variant`, `width`, the flow stream's
-overrides), the image size, flow stack and preprocessing; `--seed`/`--num-sequences` simulate a
+overrides), the image size, flow stack and preprocessing; `--seed`/`--num_sequences` simulate a
 dataset of its own (prepared like the config's), so the sequences a network is later evaluated on
 are never seen here. Targets per frame, from each recording's truth.npz (z-scored):
 

@@ -1,9 +1,9 @@
 """How much of the catheter's configuration does a shape representation carry? A linear probe of each,
 beside the true-configuration oracle, on a simulated seed.
 
-  python tools/probe_shape.py --seed 61 [--num-sequences 32] [--folds 4] [--out runs/probe-shape]
+  python tools/probe_shape.py --seed 61 [--num_sequences 32] [--folds 4] [--out runs/probe-shape]
 
-Simulates `--num-sequences` recordings of the 'small' preset at `--seed` (use seeds nothing was tuned
+Simulates `--num_sequences` recordings of the 'small' preset at `--seed` (use seeds nothing was tuned
 on), runs ViBe and the tip angle as `cforce.prepare` does, and reads each frame's shape several ways.
 Each representation gets the same linear model as the classical baseline (`cforce.baselines`: causal
 history, standardised ridge, strength chosen by grouped CV), fitted and tested over sequence-grouped
@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cforce import cli
 from cforce import baselines
 from cforce.data import recording, sim
 from cforce.errors import cli_main
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument('--folds', type=int, default=4)
   p.add_argument('--image-size', type=int, default=32, help='S of the baseline\'s shape image (the demo\'s)')
   p.add_argument('--out', default='')
-  args = p.parse_args(argv[1:])
+  args = cli.parse_args(p, argv[1:])
   out = pathlib.Path(args.out or f'runs/probe-shape-seed{args.seed}')
   raw = out / 'raw'
   if not (raw.is_dir() and recording.list_recordings(raw)):

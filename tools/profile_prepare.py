@@ -1,7 +1,7 @@
 """Where each 640×480 frame's time goes in `cforce.prepare`, stage by stage, after compilation.
 
-  .venv/bin/python tools/profile_prepare.py [--flow-scale 0.5] [--frames 20] [--repeats 3]
-      [--image-size 224] [--sim-seed 11] [--workdir DIR]
+  .venv/bin/python tools/profile_prepare.py [--flow_scale 0.5] [--frames 20] [--repeats 3]
+      [--image_size 224] [--sim_seed 11] [--workdir DIR]
 
 Simulates one recording with the project's simulator (cforce.data.sim, 640×480), writes it in the
 recording format (PNG frames) to a temp folder (or --workdir), and times, per frame:
@@ -30,6 +30,7 @@ medians over repeats, and old against new in the same session.
 from __future__ import annotations
 
 import argparse
+import sys
 import os
 import pathlib
 import resource
@@ -42,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cforce import cli
 from cforce import prepare
 from cforce.data import recording as recording_lib
 from cforce.data import sim
@@ -178,7 +180,7 @@ def main(argv=None) -> None:
   parser.add_argument('--repeats', type=int, default=3, help='timed passes over the recording (3)')
   parser.add_argument('--sim-seed', type=int, default=11, help='seed of the simulated recording')
   parser.add_argument('--workdir', help='folder for the recording (default: a temp folder, removed)')
-  args = parser.parse_args(argv)
+  args = cli.parse_args(parser, sys.argv[1:] if argv is None else argv)
   params = prepare.make_params(image_size=args.image_size, flow_scale=args.flow_scale)
   with tempfile.TemporaryDirectory(prefix='profile_prepare_') as tmp:
     rec_dir = write_simulated(pathlib.Path(args.workdir or tmp), args.frames, args.sim_seed)

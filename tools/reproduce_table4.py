@@ -2,20 +2,20 @@
 """The paper's comparison on the simulator: all ten Table-III networks with sequence-grouped k-fold
 cross-validation, beside the median and ridge baselines, written up as a markdown page.
 
-  python tools/reproduce_table4.py --out docs [--seed 31] [--num-sequences 32] [--folds 4]
+  python tools/reproduce_table4.py --out docs [--seed 31] [--num_sequences 32] [--folds 4]
       [--config experiments/small.py] [--networks lstm_mfn,lstm_concat,...]
-      [--curve 8,16,32,64,0] [--curve-sequences 128] [--curve-folds 2] [--paper]
+      [--curve 8,16,32,64,0] [--curve_sequences 128] [--curve_folds 2] [--paper]
       [--pretrained weights/sim-shape,weights/sim-flow]
-      [--workdir runs/table4] [--data-root data] [--tuned-seeds 0,7,21,22] [--config.FIELD=VALUE ...]
+      [--workdir runs/table4] [--data_root data] [--tuned_seeds 0,7,21,22] [--config.FIELD=VALUE ...]
 
 Steps (each resumable: a rerun reads the folds already finished and trains the rest):
-  1. simulate `--num-sequences` sequences of the config's preset at `--seed` (pick a seed the configs
+  1. simulate `--num_sequences` sequences of the config's preset at `--seed` (pick a seed the configs
      were not tuned on), prepare them, and train every network of `--networks` on every fold of
      `--folds`-fold CV (`--config FILE:<network>` gives each network's config, default the CPU-sized
      `cforce.configs.small`);
   2. the learning curve: the best network (lowest mean test MAE) retrained on `--curve` training
-     sequences (0 = all of them) of a `--curve-sequences` dataset of the same seed, on its first
-     `--curve-folds` folds, with the baselines fitted on the same sequences;
+     sequences (0 = all of them) of a `--curve_sequences` dataset of the same seed, on its first
+     `--curve_folds` folds, with the baselines fitted on the same sequences;
   3. with `--paper`: lstm_mfn on the `paper` preset (28 sequences, 3848 frames, the paper's test split
      of the 4 longest and 4 shortest sequences), its MAE as % of the force range beside the paper's;
   4. with `--pretrained SHAPE,FLOW`: lstm_shape, lstm_flow and lstm_mfn on the same folds with those
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
   args, overrides = experiment.parse_tool_args(p, argv[1:])
   args.networks = [n for n in args.networks.split(',') if n]
   args.curve = _ints(args.curve, '--curve')
-  args.tuned_seeds = _ints(args.tuned_seeds, '--tuned-seeds')
+  args.tuned_seeds = _ints(args.tuned_seeds, '--tuned_seeds')
   args.pretrained = args.pretrained.split(',') if args.pretrained else None
   if args.pretrained and len(args.pretrained) != 2:
     raise ConfigError('--pretrained: SHAPE_WEIGHTS,FLOW_WEIGHTS (two folders of tools/pretrain_backbone.py)')
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
   if args.folds < 2:
     raise ConfigError('--folds: needs at least 2')
   if not 1 <= args.curve_folds <= args.folds:
-    raise ConfigError(f'--curve-folds: must be in 1..{args.folds}')
+    raise ConfigError(f'--curve_folds: must be in 1..{args.folds}')
   experiment.enable_compilation_cache()
 
   def log(msg):

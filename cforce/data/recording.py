@@ -176,7 +176,7 @@ def list_recordings(root, skip_bad: bool = False) -> list[pathlib.Path]:
   if bad and not skip_bad:
     more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
     raise RecordingError(bad[0], f"a folder without {META}, so not a recording{more}; remove it, or pass "
-                         "--skip-bad to leave such folders out")
+                         "--skip_bad to leave such folders out")
   if bad:
     print(f"cforce: skipping {len(bad)} folder(s) of {root} without {META}: "
           f"{', '.join(p.name for p in bad)}", file=sys.stderr)
