@@ -35,7 +35,7 @@ from cforce import checkpoint as ckpt_lib
 from cforce import cli
 from cforce import losses
 from cforce import metrics as metrics_lib
-from cforce import prepare as prepare_lib
+from cforce import preparation as prepare_lib
 from cforce.data import dataset
 from cforce.data import pipeline
 from cforce.data import recording

@@ -131,7 +131,7 @@ def test_kill_9_during_training_then_the_same_command_ends_as_an_uninterrupted_r
 def test_kill_9_during_prepare_then_the_same_command_builds_the_same_dataset(tmp_path):
   from test_prepare import _synthetic  # pylint: disable=g-import-not-at-top
   from cforce.data.recording import write_recording  # pylint: disable=g-import-not-at-top
-  from cforce import prepare  # pylint: disable=g-import-not-at-top
+  from cforce import preparation as prepare  # pylint: disable=g-import-not-at-top
   raw = tmp_path / 'raw'
   for i in range(4):
     write_recording(raw / f'seq_{i}', **_synthetic(5, i))

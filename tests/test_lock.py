@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from cforce import lock
-from cforce import prepare
+from cforce import preparation as prepare
 from cforce import training
 from cforce.errors import ConfigError
 

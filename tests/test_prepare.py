@@ -13,11 +13,12 @@ import pytest
 import tensorflow_datasets as tfds
 
 from cforce import prepare as prep
+from cforce.preparation import compute as prep_compute
 from cforce.data import dataset
 from cforce.data.recording import load_recording, write_recording
 from cforce.data import sim
 from cforce.errors import RecordingError, cli_main
-from cforce.preprocess import flow_encoding
+from cforce.preprocess import flow_encoding, tvl1
 
 S = 32
 # Small TV-L1 settings keep compilation and runtime short; every test uses the same ones, so the
@@ -133,7 +134,7 @@ def _count_compute(monkeypatch, fail_on=None):
       raise RuntimeError(f"interrupted at {rec.name}")
     return real(rec, *args, **kwargs)
 
-  monkeypatch.setattr(prep, "compute_example", spy)
+  monkeypatch.setattr(prep_compute, "compute_example", spy)  # where the build looks it up
   return calls
 
 
@@ -282,7 +283,7 @@ def test_flow_is_in_px_of_the_crop_at_any_flow_scale(raw, monkeypatch, flow_scal
     return jnp.broadcast_to(jnp.asarray([1.0, -0.5], jnp.float32), frame0.shape + (2,))
 
   params = prep.make_params(image_size=S, flow_bound=BOUND, flow_scale=flow_scale, tvl1_params=TVL1)
-  monkeypatch.setattr(prep.tvl1, "tvl1_flow", constant_flow)
+  monkeypatch.setattr(tvl1, "tvl1_flow", constant_flow)
   rec = load_recording(raw / "seq_a")
   example, _ = prep.compute_example(rec, params)
   assert seen == [(round(120 * flow_scale), round(160 * flow_scale))] * (rec.num_frames - 1)

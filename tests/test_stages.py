@@ -10,7 +10,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from cforce import prepare as prep
+from cforce import preparation as prep
 from cforce import streaming
 from cforce.data import dataset
 from cforce.data.recording import load_recording, write_recording

@@ -45,7 +45,7 @@ def write_tiny_dataset(data_dir: pathlib.Path, num: int = 12, size: int = 16, se
 def simulate_and_prepare(root: pathlib.Path, num: int, seed: int) -> pathlib.Path:
   """`num` simulated 'small' recordings in root/raw, prepared at 16 px (flow stack 2, TV-L1 at 1/8
   resolution) into root/prepared; returns the prepared dataset's folder."""
-  from cforce import prepare  # pylint: disable=g-import-not-at-top
+  from cforce import preparation as prepare  # pylint: disable=g-import-not-at-top
   from cforce.data import sim  # pylint: disable=g-import-not-at-top
   sim.simulate_dataset(root / 'raw', num, seed=seed, preset='small', progress=False)
   return prepare.prepare(root / 'raw', root / 'prepared', image_size=16, flow_stack=2, flow_scale=0.125,

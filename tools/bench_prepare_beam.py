@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from cforce import cli
-from cforce import prepare as prep
+from cforce import preparation as prep
 from cforce.data import dataset, sim
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from cforce import cli
 from cforce import evaluation
 from cforce import experiment
-from cforce import prepare
+from cforce import preparation as prepare
 from cforce import stream
 from cforce import training
 from cforce.data import dataset

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cforce import cli
-from cforce import prepare
+from cforce import preparation as prepare
 from cforce.data import recording as recording_lib
 from cforce.data import sim
 from cforce.preprocess import shape, tip_angle, tvl1
