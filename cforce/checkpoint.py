@@ -45,7 +45,8 @@ def save_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict) -
 
 
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
-  """The config saved by `save_config` (lists come back as tuples, as the experiment files write them)."""
+  """The config saved by `save_config` (lists come back as tuples, as the experiment files write them),
+  with the fields added since it was saved filled in (`cforce.configs.complete`)."""
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.is_file():
     raise ConfigError(f'{path}: no saved config (is {workdir} a training run directory?)')
@@ -61,7 +62,8 @@ def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
       return tuple(to_tuples(v) for v in x)
     return x
 
-  return ml_collections.ConfigDict(to_tuples(raw))
+  from cforce import configs  # pylint: disable=g-import-not-at-top  (configs -> models -> this module)
+  return configs.complete(ml_collections.ConfigDict(to_tuples(raw)))
 
 
 def _path_str(path) -> str:

@@ -161,3 +161,38 @@ def small(name: str) -> ml_collections.ConfigDict:
   t.early_stopping_patience = 0  # the best validation checkpoint is kept; a few validation
                                  # sequences are too few to stop on
   return c
+
+
+# Fields added after runs were first saved, with the value an older run was trained with where that
+# differs from today's default: such a run resumes, evaluates and streams as it was trained.
+SAVED_BEFORE = {'model.standardize': False}
+
+
+def complete(saved: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A saved run's config with every field it lacks filled in: from `SAVED_BEFORE`, else with today's
+  default of its network (`base`). The one place where a field added later gets its value for older
+  runs, so the code reads every field directly."""
+  name = saved.get('model', {}).get('name')
+  if name not in estimator.TABLE_III:
+    return saved
+  out = base(name).to_dict()
+
+  def overlay(dst, src):
+    for k, v in src.items():
+      if isinstance(v, dict) and isinstance(dst.get(k), dict):
+        overlay(dst[k], v)
+      else:
+        dst[k] = v
+
+  for dotted, value in SAVED_BEFORE.items():
+    section, _, field = dotted.rpartition('.')
+    if field not in _section(saved.to_dict(), section):
+      _section(out, section)[field] = value
+  overlay(out, saved.to_dict())
+  return ml_collections.ConfigDict(out)
+
+
+def _section(d: dict, dotted: str) -> dict:
+  for part in filter(None, dotted.split('.')):
+    d = d.setdefault(part, {})
+  return d

@@ -84,7 +84,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('data.split', d.split, SPLITS),
       ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
   ]
-  if m.backbone.get('variant_flow', ''):
+  if m.backbone.variant_flow:
     choices.append(('model.backbone.variant_flow', m.backbone.variant_flow, resnet.VARIANTS))
   for field, value, allowed in choices:
     if value not in allowed:
@@ -97,7 +97,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('train.keep_checkpoints', c.train.keep_checkpoints >= 1, '≥ 1'),
       ('loss.alpha', math.isfinite(c.loss.alpha) and c.loss.alpha >= 0, 'a finite number ≥ 0'),
       ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
-      ('train.window', not (c.model.get('geometry_history', False) and c.train.get('window', 0) > 0),
+      ('train.window', not (c.model.geometry_history and c.train.window > 0),
        '0 with model.geometry_history (the history is relative to a sequence\'s first frame, which a '
        'random window cuts off)'),
   ]
@@ -158,7 +158,7 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
                         f'{info[field]}; prepare it again or point data.dir elsewhere')
   split = pipeline.make_split(examples, config.data, config.seed)
   mods = tuple(config.model.modalities)
-  geometry = bool(config.model.get('use_geometry', False))
+  geometry = bool(config.model.use_geometry)
   if config.model.backbone.frozen:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
@@ -179,15 +179,15 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   tip angle and force always, cached features of a frozen backbone per modality, the shape moments
   (model.use_geometry) and their history (model.geometry_history). `init_state` keeps the ones the
   model reads."""
-  if not config.model.get('standardize', False):
+  if not config.model.standardize:
     return None
   model_cfg = config.model
   keys = tuple(model_cfg.modalities) if model_cfg.backbone.frozen else ()
-  geometry = bool(model_cfg.get('use_geometry', False))
+  geometry = bool(model_cfg.use_geometry)
   if geometry:
     keys += ('geometry',)
   history_of = ()
-  if model_cfg.get('geometry_history', False):
+  if model_cfg.geometry_history:
     history_of = ('geometry',) * geometry + ('angle',) * bool(model_cfg.use_angle)
   items = data.items
   if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
@@ -208,7 +208,7 @@ def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None 
   else:
     order = pipeline.epoch_batches(indices, config.train.batch_size, seed=config.seed, epoch=epoch,
                                    lengths=data.lengths, bucket_batches=config.data.bucket_batches)
-    window = int(config.train.get('window', 0))
+    window = int(config.train.window)
     if window > 0:
       prepare = pipeline.random_windows(window, seed=config.seed, epoch=epoch, prepare=data.prepare)
   return order, pipeline.iterate_batches(data.items, order, config.train.batch_size,

@@ -464,8 +464,8 @@ def _sizes_text(configs: dict) -> str:
 
 def _length_text(config) -> str:
   t, o = config.train, config.optim
-  length = f'{t.steps} Adam steps' if t.get('steps', 0) else f'{t.epochs} epochs'
-  sched = ('warm-up + cosine, peak' if o.get('schedule', 'constant') == 'warmup_cosine' else 'learning rate')
+  length = f'{t.steps} Adam steps' if t.steps else f'{t.epochs} epochs'
+  sched = ('warm-up + cosine, peak' if o.schedule == 'warmup_cosine' else 'learning rate')
   return f'{length} ({sched} {o.learning_rate:g}, batch {t.batch_size})'
 
 

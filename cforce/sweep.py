@@ -111,7 +111,7 @@ def make_programs(config: ml_collections.ConfigDict, data: experiment.Data,
   step = training.make_train_step(model, tx, config)
   predict = experiment.make_predict(model, config)
   if vmapped:
-    mesh = parallel.make_mesh(config.train.get('devices', 0))
+    mesh = parallel.make_mesh(config.train.devices)
     spread, whole = parallel.batch_sharding(mesh), parallel.replicated(mesh)
     # Every device trains the same number of points: pad with copies of the last one.
     groups = [list(points) + [points[-1]] * (-len(points) % mesh.size)]
@@ -296,7 +296,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
     raise ConfigError("sweep mode: one of 'auto', 'measure', 'vmapped', 'sequential', 'both', "
                       f"got {mode!r}")
   config = experiment.resolve_config(config)
-  mesh = parallel.make_mesh(config.train.get('devices', 0))
+  mesh = parallel.make_mesh(config.train.devices)
   if mode == 'auto':
     mode = auto_mode(num_devices=mesh.size)
   workdir = pathlib.Path(workdir)

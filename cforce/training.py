@@ -55,7 +55,7 @@ def schedule(config, total_steps: int) -> optax.Schedule:
                       f'got {o.schedule!r}')
   if o.schedule == 'constant':
     return optax.constant_schedule(lr)
-  warmup = int(min(o.get('warmup_steps', 0), max(total_steps - 1, 0)))
+  warmup = int(min(o.warmup_steps, max(total_steps - 1, 0)))
   return optax.warmup_cosine_decay_schedule(0.0, lr, warmup_steps=warmup,
                                             decay_steps=max(total_steps, warmup + 1), end_value=0.0)
 
@@ -65,10 +65,10 @@ def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
   at optim.clip_norm (0 = no clipping)."""
   o = config.optim
   lr = schedule(config, total_steps)
-  wd = float(o.get('weight_decay', 0.0))
+  wd = float(o.weight_decay)
   opt = (optax.adamw(lr, b1=o.b1, b2=o.b2, weight_decay=wd) if wd > 0
          else optax.adam(lr, b1=o.b1, b2=o.b2))
-  clip = float(o.get('clip_norm', 0.0))
+  clip = float(o.clip_norm)
   return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
 
 
@@ -76,7 +76,7 @@ def duration(config, num_train: int) -> tuple[int, int]:
   """(epochs, steps per epoch) of a run over `num_train` training sequences: train.steps when it is
   set (rounded up to whole epochs), else train.epochs."""
   per_epoch = -(-num_train // config.train.batch_size)
-  steps = int(config.train.get('steps', 0))
+  steps = int(config.train.steps)
   epochs = -(-steps // per_epoch) if steps > 0 else int(config.train.epochs)
   return epochs, per_epoch
 
@@ -242,7 +242,7 @@ def check_rerun(workdir: pathlib.Path, config: ml_collections.ConfigDict, allow_
   if not diff:
     return False
   fixed = [k for k in diff if k not in RESUMABLE]
-  if config.optim.get('schedule', 'constant') != 'constant':
+  if config.optim.schedule != 'constant':
     fixed += [k for k in ('train.epochs', 'train.steps') if k in diff]
   shown = '; '.join(f'{k}: {a!r} -> {b!r}' for k, (a, b) in list(diff.items())[:4])
   more = f' and {len(diff) - 4} more' if len(diff) > 4 else ''
@@ -293,7 +293,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
 
 def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[State, experiment.Data]:
   """The body of `train`, run under the run directory's lock."""
-  mesh = parallel.make_mesh(int(config.train.get('devices', 0)))
+  mesh = parallel.make_mesh(int(config.train.devices))
   parallel.check_batch_size(int(config.train.batch_size), mesh)  # before anything is written
   primary = parallel.is_primary()
   if check_rerun(workdir, config, allow_changes) and primary:
@@ -327,7 +327,7 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   predict_fn = jax.jit(experiment.make_predict(model, config))
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
   patience = config.train.early_stopping_patience
-  every = max(1, int(config.train.get('eval_every', 1)))
+  every = max(1, int(config.train.eval_every))
   # On resume, TensorBoard hides what the previous process logged after the checkpoint it resumes
   # from (those steps are trained again), as the metrics log is truncated to it.
   resumed = int(state['step'])
@@ -377,7 +377,7 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
       variables = experiment.variables_of(state)
       if jax.process_count() > 1:  # each process validates on its own device, without collectives
         variables = parallel.local_copy(variables)
-      if config.train.get('log_train_mae', True):
+      if config.train.log_train_mae:
         record['train_mae'] = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.train,
                                                               config), data, data.split.train)['mae']
       if data.split.val:

@@ -84,3 +84,19 @@ def test_a_file_cut_or_changed_after_writing_is_damage(tmp_path, capsys):
   state, step = ckpts.restore(_state(0), 'latest')
   assert step == 1 and 'differs from its digest' in capsys.readouterr().err
   ckpts.close()
+
+
+def test_a_saved_config_lacking_later_fields_is_completed_on_load(tmp_path):
+  """Runs saved before a field existed load with the value they were trained with (SAVED_BEFORE) or,
+  for every other missing field, today's default; what they saved stays as it was."""
+  import json  # pylint: disable=g-import-not-at-top
+  from cforce import configs  # pylint: disable=g-import-not-at-top
+  c = configs.small('gru_shape')
+  checkpoint.save_config(tmp_path, c)
+  raw = json.loads((tmp_path / checkpoint.CONFIG_FILE).read_text())
+  del raw['model']['standardize'], raw['train']['window'], raw['optim']['clip_norm']
+  (tmp_path / checkpoint.CONFIG_FILE).write_text(json.dumps(raw))
+  loaded = checkpoint.load_config(tmp_path)
+  assert loaded.model.standardize is False  # older runs were not standardised
+  assert loaded.train.window == 0 and loaded.optim.clip_norm == 0.0  # today's defaults
+  assert loaded.optim.learning_rate == c.optim.learning_rate and loaded.model.shape_layers == (32, 16)

@@ -194,18 +194,18 @@ def backbone_architecture(model_cfg: ml_collections.ConfigDict, modality: str) -
   bb = model_cfg.backbone
   depth, variant, width, suffix = int(bb.depth), str(bb.variant), int(bb.width), ''
   if modality == 'flow':
-    if bb.get('depth_flow', 0):
+    if bb.depth_flow:
       depth, suffix = int(bb.depth_flow), '_flow'
-    if bb.get('variant_flow', ''):
+    if bb.variant_flow:
       variant = str(bb.variant_flow)
-    if bb.get('width_flow', 0):
+    if bb.width_flow:
       width = int(bb.width_flow)
   try:
     resnet.architecture(depth)
   except ValueError as e:
     raise ConfigError(f'model.backbone.depth{suffix}: {e}') from None
   if variant not in resnet.VARIANTS:
-    field = 'variant_flow' if modality == 'flow' and bb.get('variant_flow', '') else 'variant'
+    field = 'variant_flow' if modality == 'flow' and bb.variant_flow else 'variant'
     raise ConfigError(f'model.backbone.{field}: must be one of {resnet.VARIANTS}, got {variant!r}')
   if width < 1:
     raise ConfigError(f'model.backbone.width: must be ≥ 1, got {width}')
@@ -259,11 +259,11 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
   use_angle = bool(model_cfg.use_angle)
   _check(not use_angle or 'shape' in modalities, 'use_angle', 'the tip angle joins the shape stream, '
          f'which {modalities} lacks')
-  use_geometry = bool(model_cfg.get('use_geometry', False))
+  use_geometry = bool(model_cfg.use_geometry)
   _check(not use_geometry or 'shape' in modalities, 'use_geometry', 'the shape moments join the shape '
          f'stream, which {modalities} lacks')
-  geometry_history = bool(model_cfg.get('geometry_history', False))
-  geometry_skip = bool(model_cfg.get('geometry_skip', False))
+  geometry_history = bool(model_cfg.geometry_history)
+  geometry_skip = bool(model_cfg.geometry_skip)
   for field, on in (('geometry_history', geometry_history), ('geometry_skip', geometry_skip)):
     _check(not on or use_angle or use_geometry, field, 'needs geometric inputs (use_angle or use_geometry)')
   n_geometric = (int(use_angle) + 6 * int(use_geometry)) * (len(history.NAMES) if geometry_history else 1)

@@ -45,7 +45,7 @@ def weights_path(model_cfg, modality: str) -> str:
   """
   bb = model_cfg.backbone
   specific = bb.get(f'weights_{modality}', '')
-  return specific or bb.get('weights', '')
+  return specific or bb.weights
 
 
 def _weights_identity(path: str) -> str:
