@@ -5,7 +5,10 @@
   train_folds(config, workdir)              every cross-validation fold, mean ± std in DIR/cv.json
 
 and their parts: the optimizer (`schedule`, `make_optimizer`), the run's length (`duration`), the state
-before the first step (`init_state`, `load_backbone_weights`) and the jitted step (`make_train_step`).
+before the first step (`init_state`, `load_backbone_weights`), the jitted step (`make_train_step`),
+and the loop's named parts: `create_state` (fresh or resumed), `train_epoch`, `evaluate`, and the
+host's bookkeeping of epochs, validation and early stopping (`new_progress`, `update_progress`),
+checkpointed beside the device state.
 The run directory's layout is in `cforce.train`.
 """
 
@@ -85,7 +88,7 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
                stats: Mapping[str, np.ndarray] | None = None) -> State:
   """The training state before the first step, a pure function of config.seed (and `stats`).
 
-  {'params', 'opt_state', 'step', 'epoch', 'epoch_logged', 'best_val', 'bad_epochs', 'stopped', 'rng'} plus
+  {'params', 'opt_state', 'step', 'rng'} plus
   'model_state': the estimator's `stats` collection (`stats`, e.g. from `data_statistics`, replacing
   its identity initialisation; entries the model does not read, such as the tip angle's for a
   flow-only network, are left out) and BatchNorm statistics when the model has any.
@@ -104,9 +107,7 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
   if not config.model.backbone.frozen:
     params, variables = load_backbone_weights(config, params, variables)
   state = {
-      'params': params, 'opt_state': tx.init(params), 'step': jnp.int32(0), 'epoch': jnp.int32(0),
-      'best_val': jnp.float32(np.inf), 'bad_epochs': jnp.int32(0), 'stopped': jnp.int32(0),
-      'epoch_logged': jnp.int32(0),
+      'params': params, 'opt_state': tx.init(params), 'step': jnp.int32(0),
       'rng': jax.random.fold_in(key, 1),
   }
   if variables:
@@ -291,8 +292,91 @@ def train(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
     return _train(config, workdir, data, allow_changes)
 
 
+# --------------------------------------------------------------------------------------------------
+# Progress: the host's bookkeeping of a run (epochs done, validation, early stopping), checkpointed
+# beside the device state under the same names as before it moved to the host.
+
+PROGRESS = {'epoch': np.int32, 'epoch_logged': np.int32, 'best_val': np.float32, 'bad_epochs': np.int32,
+            'stopped': np.int32}
+
+
+def new_progress() -> dict:
+  """The bookkeeping before the first epoch: epochs trained and logged, the best validation MAE so
+  far, the epochs since it improved, and whether early stopping has ended the run."""
+  return {'epoch': 0, 'epoch_logged': 0, 'best_val': float('inf'), 'bad_epochs': 0, 'stopped': False}
+
+
+def _progress_arrays(progress: Mapping) -> dict:
+  return {k: np.asarray(progress[k], dtype) for k, dtype in PROGRESS.items()}
+
+
+def update_progress(progress: Mapping, val: float, epoch: int, patience: int) -> tuple[dict, bool]:
+  """The bookkeeping after validating at the end of `epoch` (1-based): (new progress, improved)."""
+  since = epoch - int(progress['epoch_logged'])
+  improved = val < float(progress['best_val'])
+  bad = 0 if improved else int(progress['bad_epochs']) + since
+  return {'epoch': epoch, 'epoch_logged': epoch, 'best_val': min(val, float(progress['best_val'])),
+          'bad_epochs': bad, 'stopped': bool(patience) and bad >= patience}, improved
+
+
+# --------------------------------------------------------------------------------------------------
+# The parts of a run.
+
+
+def create_state(config, workdir: pathlib.Path, model, tx, data: experiment.Data, ckpts) -> tuple[State, dict]:
+  """(device state, progress): fresh, or the latest checkpoint's."""
+  _, first = experiment.batches_of(data, data.split.train[:1], config)
+  state = init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  progress = new_progress()
+  if ckpts.latest_step() is not None:
+    saved, step = ckpts.restore({**state, **_progress_arrays(progress)}, 'latest')
+    state = {k: v for k, v in saved.items() if k not in PROGRESS}
+    progress = {k: (bool(saved[k]) if k == 'stopped' else PROGRESS[k](saved[k]).item()) for k in PROGRESS}
+    print(f'cforce: resuming {workdir} from step {step} (epoch {progress["epoch"]})', file=sys.stderr)
+  return state, progress
+
+
+def train_epoch(step_fn, state: State, data: experiment.Data, config, epoch: int, *, mesh, rows, alpha, beta,
+                bar, workdir: pathlib.Path, ckpts) -> tuple[State, dict]:
+  """One epoch of steps: (state, {'losses', 'grad_norms', 'param_norm', 'seconds'}). A non-finite loss
+  stops the run with one line naming the last good checkpoint."""
+  start, losses, grad_norms, param_norm = time.time(), [], [], float('nan')
+  for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch, rows=rows)[1]:
+    state, loss, telemetry = step_fn(state, parallel.shard_batch(batch, mesh), alpha, beta)
+    loss = float(loss)
+    if not math.isfinite(loss):
+      last = ckpts.latest_step()
+      kept = f'the last good checkpoint is step {last}' if last is not None else 'no checkpoint was written'
+      raise NonFiniteLossError(f'{workdir}: training loss is {loss} at step {int(state["step"])} '
+                               f'(epoch {epoch + 1}); stopped, {kept}')
+    losses.append(loss)
+    grad_norms.append(float(telemetry['grad_norm']))
+    param_norm = float(telemetry['param_norm'])
+    bar.update(1)
+    bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
+  return state, {'losses': losses, 'grad_norms': grad_norms, 'param_norm': param_norm,
+                 'seconds': time.time() - start}
+
+
+def evaluate(predict_fn, state: State, data: experiment.Data, config) -> dict:
+  """The MAE of the training split (train.log_train_mae) and the validation metrics, N."""
+  variables = experiment.variables_of(state)
+  if jax.process_count() > 1:  # each process validates on its own device, without collectives
+    variables = parallel.local_copy(variables)
+  out = {}
+  if config.train.log_train_mae:
+    out['train_mae'] = experiment.split_metrics(
+        experiment.predict_sequences(predict_fn, variables, data, data.split.train, config), data, data.split.train)['mae']
+  if data.split.val:
+    vm = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.val, config),
+                                  data, data.split.val)
+    out.update(val_mae=vm['mae'], val_mse=vm['mse'], val_rmse=vm['rmse'])
+  return out
+
+
 def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[State, experiment.Data]:
   """The body of `train`, run under the run directory's lock."""
+  # --- mesh, run directory, data
   mesh = parallel.make_mesh(int(config.train.devices))
   parallel.check_batch_size(int(config.train.batch_size), mesh)  # before anything is written
   primary = parallel.is_primary()
@@ -306,107 +390,80 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
     atomic_write_text(workdir / 'preprocess.json', json.dumps(data.info['params'], indent=2) + '\n')
   if not data.split.train:
     raise ConfigError(f'{config.data.dir}: the {config.data.split} split leaves no training sequence')
+
+  # --- model, optimizer, state
   epochs, steps_per_epoch = duration(config, len(data.split.train))
   model, tx = experiment.build_model(config), make_optimizer(config, epochs * steps_per_epoch)
-  _, first = experiment.batches_of(data, data.split.train[:1], config)
-  state = init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  learning_rate = schedule(config, epochs * steps_per_epoch)
   ckpts = ckpt_lib.Checkpoints(workdir, keep=config.train.keep_checkpoints)
-  if ckpts.latest_step() is not None:
-    state, step = ckpts.restore(state, 'latest')
-    print(f'cforce: resuming {workdir} from step {step} (epoch {int(state["epoch"])})', file=sys.stderr)
+  state, progress = create_state(config, workdir, model, tx, data, ckpts)
   if primary:
-    _truncate_log(workdir, int(state['epoch_logged']))
-
+    _truncate_log(workdir, int(progress['epoch_logged']))
   where = parallel.describe(mesh)
   state = parallel.replicate(state, mesh)
+
+  # --- the update step: one jit over the mesh, the state replicated, batches split along sequences
   step_fn = jax.jit(make_train_step(model, tx, config, telemetry=True), donate_argnums=0,
                     in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh),
                                   parallel.replicated(mesh), parallel.replicated(mesh)),
                     out_shardings=(parallel.replicated(mesh),) * 3)
-  learning_rate = schedule(config, epochs * steps_per_epoch)
   predict_fn = jax.jit(experiment.make_predict(model, config))
   alpha, beta = jnp.float32(config.loss.alpha), jnp.float32(config.loss.beta)
-  patience = config.train.early_stopping_patience
   every = max(1, int(config.train.eval_every))
-  # On resume, TensorBoard hides what the previous process logged after the checkpoint it resumes
-  # from (those steps are trained again), as the metrics log is truncated to it.
+
+  # --- logging: on resume, TensorBoard hides what the previous process logged after the checkpoint
+  # it resumes from (those steps are trained again), as the metrics log is truncated to it.
   resumed = int(state['step'])
   from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top  (0.3 s, with Cloud Storage)
   writer = (SummaryWriter(str(workdir / 'tensorboard'), purge_step=resumed + 1 if resumed else None)
             if primary else _NoWriter())
   rows = parallel.process_rows(int(config.train.batch_size)) if jax.process_count() > 1 else None
-  bar = tqdm(total=steps_per_epoch * epochs, initial=int(state['step']), unit='step',
+  bar = tqdm(total=steps_per_epoch * epochs, initial=resumed, unit='step',
              desc=config.model.name, file=sys.stderr, dynamic_ncols=True, disable=not primary)
-  total_count = None
+
+  # --- the loop: epochs of steps; every `every` epochs (and after the last) evaluate, log, checkpoint
+  interval = None
   try:
-    for epoch in range(int(state['epoch']), epochs):
-      if int(state['stopped']):
+    for epoch in range(int(progress['epoch']), epochs):
+      if progress['stopped']:
         break
-      if total_count is None:  # the first epoch since the last log line
-        t0, total_count, grad_norms, train_s = time.time(), [0.0, 0], [], 0.0
-      epoch_start = time.time()
-      for batch in experiment.batches_of(data, data.split.train, config, epoch=epoch, rows=rows)[1]:
-        state, loss, telemetry = step_fn(state, parallel.shard_batch(batch, mesh), alpha, beta)
-        loss = float(loss)
-        grad_norms.append(float(telemetry['grad_norm']))
-        if not math.isfinite(loss):
-          last = ckpts.latest_step()
-          kept = f'the last good checkpoint is step {last}' if last is not None else 'no checkpoint was written'
-          raise NonFiniteLossError(f'{workdir}: training loss is {loss} at step {int(state["step"])} '
-                                   f'(epoch {epoch + 1}); stopped, {kept}')
-        total_count[0] += loss
-        total_count[1] += 1
-        bar.update(1)
-        bar.set_postfix(epoch=epoch + 1, loss=f'{loss:.4f}')
-      train_s += time.time() - epoch_start
-      state['epoch'] = jnp.int32(epoch + 1)
+      if interval is None:  # the first epoch since the last log line
+        interval = {'start': time.time(), 'losses': [], 'grad_norms': [], 'seconds': 0.0}
+      state, stats = train_epoch(step_fn, state, data, config, epoch, mesh=mesh, rows=rows, alpha=alpha,
+                                 beta=beta, bar=bar, workdir=workdir, ckpts=ckpts)
+      for k in ('losses', 'grad_norms'):
+        interval[k] += stats[k]
+      interval['seconds'] += stats['seconds']
+      progress = {**progress, 'epoch': epoch + 1}
       if (epoch + 1) % every and epoch + 1 < epochs:
-        state = parallel.replicate(state, mesh)
-        continue  # validation, checkpoint and log line every `every` epochs and after the last
-      since = epoch + 1 - int(state['epoch_logged'])
-      # Telemetry of the steps since the last line: the rate of the last step, the mean gradient norm,
-      # the parameters' norm now, and the training steps per second (data, step and host sync).
+        continue
+      n = len(interval['losses'])
       record = {'epoch': epoch + 1, 'step': int(state['step']),
-                'train_loss': total_count[0] / max(total_count[1], 1),
+                'train_loss': sum(interval['losses']) / max(n, 1),
                 'learning_rate': float(learning_rate(max(int(state['step']) - 1, 0))),
-                'grad_norm': float(np.mean(grad_norms)) if grad_norms else float('nan'),
-                'param_norm': float(telemetry['param_norm']) if grad_norms else float('nan'),
-                'steps_per_s': total_count[1] / train_s if train_s > 0 else float('nan'),
+                'grad_norm': float(np.mean(interval['grad_norms'])) if n else float('nan'),
+                'param_norm': stats['param_norm'],
+                'steps_per_s': n / interval['seconds'] if interval['seconds'] > 0 else float('nan'),
                 'devices': where['devices'], 'processes': where['processes']}
-      total_count = None
-      variables = experiment.variables_of(state)
-      if jax.process_count() > 1:  # each process validates on its own device, without collectives
-        variables = parallel.local_copy(variables)
-      if config.train.log_train_mae:
-        record['train_mae'] = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.train,
-                                                              config), data, data.split.train)['mae']
-      if data.split.val:
-        vm = experiment.split_metrics(experiment.predict_sequences(predict_fn, variables, data, data.split.val, config),
-                           data, data.split.val)
-        record.update(val_mae=vm['mae'], val_mse=vm['mse'], val_rmse=vm['rmse'])
-        val = vm['mae']
-      else:  # no validation sequences: the latest epoch is the best one
-        val = -float(epoch)
-      improved = val < float(state['best_val'])
-      state['best_val'] = jnp.float32(min(val, float(state['best_val'])))
-      state['bad_epochs'] = jnp.int32(0 if improved else int(state['bad_epochs']) + since)
-      state['stopped'] = jnp.int32(bool(patience) and int(state['bad_epochs']) >= patience)
-      state['epoch_logged'] = jnp.int32(epoch + 1)
-      record['time_s'] = time.time() - t0
+      record.update(evaluate(predict_fn, state, data, config))
+      val = record['val_mae'] if data.split.val else -float(epoch)  # no validation: the latest is the best
+      progress, improved = update_progress(progress, val, epoch + 1, config.train.early_stopping_patience)
+      record['time_s'] = time.time() - interval['start']
+      interval = None
       if primary:
         _log(workdir, writer, record)  # before the checkpoint: a kill between the two repeats this epoch
-      state = parallel.replicate(state, mesh)  # the bookkeeping set above joins the mesh
-      ckpts.save(int(state['step']), state, metrics={'val_mae': float(val)}, is_best=improved)
+      ckpts.save(int(state['step']), {**state, **_progress_arrays(progress)}, metrics={'val_mae': float(val)},
+                 is_best=improved)
       bar.set_postfix(epoch=epoch + 1, loss=f'{record["train_loss"]:.4f}',
                       val_mae=f'{record.get("val_mae", float("nan")):.4f}')
-      if int(state['stopped']):
-        print(f'cforce: early stopping after epoch {epoch + 1} (no val MAE improvement in {patience})',
-              file=sys.stderr)
+      if progress['stopped']:
+        print(f'cforce: early stopping after epoch {epoch + 1} (no val MAE improvement in '
+              f'{config.train.early_stopping_patience})', file=sys.stderr)
   finally:
     bar.close()
     writer.close()
     ckpts.close()
-  return state, data
+  return {**state, **_progress_arrays(progress)}, data
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,

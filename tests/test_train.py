@@ -431,3 +431,17 @@ def test_steps_set_the_duration():
   assert training.duration(c, 10) == (3, 3)
   c.train.steps = 20
   assert training.duration(c, 10) == (7, 3)  # 20 steps of 3 per epoch, rounded up to whole epochs
+
+
+def test_early_stopping_bookkeeping_is_a_host_function():
+  """update_progress: an improvement resets the count; otherwise the epochs since the last
+  validation add up, and patience ends the run; patience 0 never does."""
+  p = training.new_progress()
+  p, improved = training.update_progress(p, 0.5, 2, patience=3)
+  assert improved and p == {'epoch': 2, 'epoch_logged': 2, 'best_val': 0.5, 'bad_epochs': 0, 'stopped': False}
+  p, improved = training.update_progress(p, 0.6, 4, patience=3)
+  assert not improved and p['bad_epochs'] == 2 and not p['stopped'] and p['best_val'] == 0.5
+  p, _ = training.update_progress(p, 0.7, 5, patience=3)
+  assert p['bad_epochs'] == 3 and p['stopped']
+  q, _ = training.update_progress({**p, 'stopped': False}, 0.9, 9, patience=0)
+  assert not q['stopped']
