@@ -43,6 +43,7 @@ from cforce.data import sim
 from cforce.errors import ConfigError
 from cforce.models import estimator
 from cforce.models import features as features_lib
+from cforce.models import fusion as fusion_lib
 from cforce.models import resnet
 from cforce.models import temporal as temporal_lib
 
@@ -75,7 +76,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   choices = [
       ('model.name', m.name, estimator.NETWORKS),
       ('model.temporal', m.temporal, tuple(temporal_lib.REGISTRY)),
-      ('model.fusion', m.fusion, estimator.FUSIONS),
+      ('model.fusion', m.fusion, tuple(fusion_lib.REGISTRY)),
       ('model.backbone.variant', m.backbone.variant, resnet.VARIANTS),
       ('model.backbone.normalization_shape', m.backbone.normalization_shape, resnet.NORMALIZATIONS),
       ('model.backbone.normalization_flow', m.backbone.normalization_flow, resnet.NORMALIZATIONS),

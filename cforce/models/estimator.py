@@ -12,7 +12,8 @@ Each stream has its own ResNet: `model.backbone.{depth,variant,width}`, which th
 with `depth_flow`, `variant_flow`, `width_flow` where set (`backbone_architecture`).
 
 Temporal blocks and fusion: `model.temporal` names a block of `cforce.models.temporal` ('lstm', 'gru',
-'transformer', or one registered there), configured by its own sub-config `model.<temporal>`.
+'transformer', or one registered there) and `model.fusion` one of `cforce.models.fusion`, each
+configured by its own sub-config (`model.transformer`, `model.mfn`).
   fusion 'none'   one modality; its LSTM/GRU stack or transformer decoder feeds the head.
   fusion 'concat' late fusion: per-step outputs of every modality's temporal block, concatenated.
   fusion 'mfn'    LSTM stacks fused by the Memory Fusion Network (`cforce.models.mfn`); per-step
@@ -89,7 +90,7 @@ import ml_collections
 import numpy as np
 
 from cforce.errors import ConfigError
-from cforce.models import mfn as mfn_lib
+from cforce.models import fusion as fusion_lib
 from cforce.models import resnet
 from cforce.models import temporal as temporal_lib
 from cforce.preprocess import history
@@ -99,7 +100,6 @@ Array = jax.Array
 NETWORKS = ('lstm_shape', 'lstm_flow', 'lstm_concat', 'lstm_mfn', 'gru_shape', 'gru_flow', 'gru_concat',
             'transformer_shape', 'transformer_flow', 'transformer_concat')
 MODALITIES = ('shape', 'flow')
-FUSIONS = ('none', 'concat', 'mfn')
 
 # Table III, the one copy: name -> modalities, temporal block, fusion, the sizes that differ from the
 # schema defaults, and the row's loss ("mae+msle" is alpha 10, beta 2.75, §III-G) and learning rate.
@@ -153,8 +153,9 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   for name in temporal_lib.BUILT_IN:
     if temporal_lib.REGISTRY[name].defaults:
       cfg[name] = ml_collections.ConfigDict(dict(temporal_lib.REGISTRY[name].defaults))
-  cfg.mfn = ml_collections.ConfigDict(dict(d_attention=128, d_mem=32, hidden=32, dropout=0.0,
-                                           gates_see_memory=True))
+  for name in fusion_lib.BUILT_IN:  # and the fusions' (model.mfn.*)
+    if fusion_lib.REGISTRY[name].defaults:
+      cfg[name] = ml_collections.ConfigDict(dict(fusion_lib.REGISTRY[name].defaults))
   cfg.head = row.get('head', (2048, 1024))
   cfg.dropout = 0.0
   cfg.standardize = True  # inputs and targets z-scored with the training split's statistics
@@ -249,13 +250,9 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
   block = temporal_lib.get(model_cfg.temporal)
   options = dict(model_cfg.get(block.name, {}))
   options = {**block.defaults, **options}
-  _check(model_cfg.fusion in FUSIONS, 'fusion', f'must be one of {FUSIONS}, got {model_cfg.fusion!r}')
-  if model_cfg.fusion == 'none':
-    _check(len(modalities) == 1, 'fusion', f"'none' takes one modality, got {modalities}")
-  else:
-    _check(len(modalities) > 1, 'fusion', f'{model_cfg.fusion!r} needs two or more modalities, got {modalities}')
-  if model_cfg.fusion == 'mfn':
-    _check(model_cfg.temporal == 'lstm', 'temporal', f"fusion 'mfn' runs on LSTMs, got {model_cfg.temporal!r}")
+  fusion = fusion_lib.get(model_cfg.fusion)
+  fusion_options = {**fusion.defaults, **dict(model_cfg.get(fusion.name, {}))}
+  fusion.check(modalities, model_cfg.temporal, fusion_options)
   use_angle = bool(model_cfg.use_angle)
   _check(not use_angle or 'shape' in modalities, 'use_angle', 'the tip angle joins the shape stream, '
          f'which {modalities} lacks')
@@ -282,15 +279,12 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
                               use_geometry=use_geometry and m == 'shape',
                               backbone_depth=None if frozen else net.depth, backbone_variant=net.variant,
                               backbone_width=net.width, in_channels=net.in_channels))
-  mcfg = model_cfg.mfn
   return Estimator(
       streams=tuple(streams), temporal=model_cfg.temporal, fusion=model_cfg.fusion,
       head=_sizes(model_cfg.head, 'head'), dropout=float(model_cfg.dropout),
       train_batch_norm=bool(model_cfg.backbone.train_batch_norm),
       temporal_options=flax.core.FrozenDict(options),
-      mfn_d_attention=int(mcfg.d_attention), mfn_d_mem=int(mcfg.d_mem),
-      mfn_hidden=int(mcfg.hidden), mfn_dropout=float(mcfg.dropout),
-      mfn_gates_see_memory=bool(mcfg.gates_see_memory), geometry_history=geometry_history,
+      fusion_options=flax.core.FrozenDict(fusion_options), geometry_history=geometry_history,
       geometry_skip=geometry_skip, streaming=bool(streaming))
 
 
@@ -304,11 +298,7 @@ class Estimator(nn.Module):
   dropout: float = 0.0
   train_batch_norm: bool = False
   temporal_options: Mapping[str, Any] = flax.core.FrozenDict()  # the block's sub-config (model.<temporal>)
-  mfn_d_attention: int = 128
-  mfn_d_mem: int = 32
-  mfn_hidden: int = 32
-  mfn_dropout: float = 0.0
-  mfn_gates_see_memory: bool = True
+  fusion_options: Mapping[str, Any] = flax.core.FrozenDict()  # the fusion's sub-config (model.<fusion>)
   geometry_history: bool = False
   geometry_skip: bool = False
   streaming: bool = False
@@ -392,13 +382,8 @@ class Estimator(nn.Module):
       raise ConfigError("model.use_geometry: True needs inputs['geometry']")
     geometric = [self._geometric(s, angle, geometry) for s in self.streams]
     feats = [self._encode(s, inputs[s.modality], g, train) for s, g in zip(self.streams, geometric)]
-    if self.fusion == 'mfn':
-      y, _ = mfn_lib.MFN(layers=tuple(s.layers for s in self.streams), d_attention=self.mfn_d_attention,
-                         d_mem=self.mfn_d_mem, hidden=self.mfn_hidden, dropout=self.mfn_dropout,
-                         gates_see_memory=self.mfn_gates_see_memory, streaming=self.streaming,
-                         name='mfn')(feats, mask, train)
-    else:
-      y = jnp.concatenate([self._temporal(s, f, mask, train) for s, f in zip(self.streams, feats)], axis=-1)
+    y = fusion_lib.get(self.fusion).fuse(self.streams, feats, mask, train, temporal=self._temporal,
+                                         options=self.fusion_options, streaming=self.streaming)
     for i, width in enumerate(self.head):
       y = nn.relu(nn.Dense(width, name=f'head_{i}')(y))
       y = nn.Dropout(self.dropout, deterministic=not train)(y)
