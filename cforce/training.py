@@ -169,7 +169,7 @@ def make_train_step(model, tx: optax.GradientTransformation, config, telemetry: 
     if model_state:
       new['model_state'] = dict(new_ms)
     if telemetry:
-      return new, loss, {'grad_norm': optax.global_norm(grads), 'param_norm': optax.global_norm(new['params'])}
+      return new, loss, {'grad_norm': optax.tree.norm(grads), 'param_norm': optax.tree.norm(new['params'])}
     return new, loss
 
   return step

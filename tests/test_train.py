@@ -97,7 +97,7 @@ def test_run_resume_identical(data_dir, tmp_path):
 
 
 def test_the_gradient_norm_logged_is_the_steps_own():
-  """make_train_step's telemetry: optax's global norm of the very gradient the step applies."""
+  """make_train_step's telemetry: the global norm of the very gradient the step applies."""
   import optax  # pylint: disable=g-import-not-at-top
   tx = optax.sgd(1.0)
 
