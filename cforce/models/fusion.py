@@ -18,6 +18,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import jax.numpy as jnp
 
+from cforce import registry
 from cforce.errors import ConfigError
 from cforce.models import mfn as mfn_lib
 
@@ -30,20 +31,9 @@ class Fusion:
   defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
-REGISTRY: dict[str, Fusion] = {}
-
-
-def register(fusion: Fusion, *, replace: bool = False) -> Fusion:
-  if fusion.name in REGISTRY and not replace:
-    raise ValueError(f'a fusion named {fusion.name!r} is registered already')
-  REGISTRY[fusion.name] = fusion
-  return fusion
-
-
-def get(name: str) -> Fusion:
-  if name not in REGISTRY:
-    raise ConfigError(f'model.fusion: must be one of {", ".join(map(repr, REGISTRY))}, got {name!r}')
-  return REGISTRY[name]
+REGISTRY: registry.Registry[Fusion] = registry.Registry('fusion', 'model.fusion')
+register = REGISTRY.register
+get = REGISTRY.lookup
 
 
 def _concat(specs, feats, mask, train, *, temporal, options, streaming):

@@ -17,6 +17,7 @@ import dataclasses
 from typing import Any, Callable, Mapping
 
 
+from cforce import registry
 from cforce.errors import ConfigError
 from cforce.models import recurrent
 from cforce.models import transformer as transformer_lib
@@ -31,20 +32,9 @@ class TemporalBlock:
   check: Callable[[Mapping[str, Any], int, bool], None] | None = None
 
 
-REGISTRY: dict[str, TemporalBlock] = {}
-
-
-def register(block: TemporalBlock, *, replace: bool = False) -> TemporalBlock:
-  if block.name in REGISTRY and not replace:
-    raise ValueError(f'a temporal block named {block.name!r} is registered already')
-  REGISTRY[block.name] = block
-  return block
-
-
-def get(name: str) -> TemporalBlock:
-  if name not in REGISTRY:
-    raise ConfigError(f'model.temporal: must be one of {", ".join(map(repr, REGISTRY))}, got {name!r}')
-  return REGISTRY[name]
+REGISTRY: registry.Registry[TemporalBlock] = registry.Registry('temporal block', 'model.temporal')
+register = REGISTRY.register
+get = REGISTRY.lookup
 
 
 def _recurrent(kind: str):

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cforce import registry
 from cforce.data import dataset
 from cforce.errors import ConfigError, RecordingError
 from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1
@@ -79,7 +80,7 @@ class Stage:
   transient: tuple[str, ...] = ()              # outputs that only feed later stages
 
 
-REGISTRY: dict[str, Stage] = {}
+REGISTRY: registry.Registry[Stage] = registry.Registry('preprocessing stage', 'stages')
 DEFAULT = ('vibe', 'shape', 'tip_angle', 'flow')
 
 
@@ -88,12 +89,7 @@ def names_of(params: Mapping[str, Any]) -> tuple[str, ...]:
   return tuple(params.get('stages', DEFAULT))
 
 
-def register(stage: Stage, *, replace: bool = False) -> Stage:
-  """Adds `stage` to the registry under its name (an existing name only with `replace`)."""
-  if stage.name in REGISTRY and not replace:
-    raise ValueError(f'a preprocessing stage named {stage.name!r} is registered already')
-  REGISTRY[stage.name] = stage
-  return stage
+register = REGISTRY.register
 
 
 def resolve(names: Sequence[str]) -> tuple[Stage, ...]:
