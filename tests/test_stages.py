@@ -2,8 +2,6 @@
 and nowhere else, is written by cforce.prepare and yields the same values frame by frame in
 cforce.streaming (the library of cforce.stream)."""
 
-import dataclasses
-import math
 
 import cv2
 import ml_collections

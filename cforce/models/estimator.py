@@ -248,8 +248,7 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
          and all(m in MODALITIES for m in modalities), 'modalities',
          f'must be distinct entries of {MODALITIES}, got {modalities}')
   block = temporal_lib.get(model_cfg.temporal)
-  options = dict(model_cfg.get(block.name, {}))
-  options = {**block.defaults, **options}
+  options = {**block.defaults, **dict(model_cfg.get(block.name, {}))}
   fusion = fusion_lib.get(model_cfg.fusion)
   fusion_options = {**fusion.defaults, **dict(model_cfg.get(fusion.name, {}))}
   fusion.check(modalities, model_cfg.temporal, fusion_options)
