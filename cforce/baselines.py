@@ -15,6 +15,12 @@ A network that does not beat both has not learned to estimate force:
 Per-frame geometric features (`geometric_features`): the shape image's area, centroid and second
 central moments (`cforce.preprocess.moments`) and the tip angle in radians.
 
+Where the prepared sequences hold the 'links' stage's reading (`cforce.preprocess.links`: the joints'
+bending read off the tube's edges, and the tissue angle), a third predictor shows what that reading
+alone is worth to a linear model, so the networks that read it are measured against it too:
+
+  ridge_links  the ridge model on the geometric features followed by the links reading.
+
 On simulated recordings, whose truth.npz holds the catheter's true configuration, two references
 bound what any estimator can reach from the video:
 
@@ -48,9 +54,13 @@ def geometric_features(shape: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
   return np.concatenate([moments.shape_moments(shape).astype(np.float64), angle[:, None]], axis=1)
 
 
-def sequence_design(example: Mapping[str, np.ndarray]) -> np.ndarray:
-  """The ridge model's (T, 49) design matrix of one prepared sequence (keys 'shape', 'angle')."""
-  return history.causal_history(geometric_features(example['shape'], example['angle']))
+def sequence_design(example: Mapping[str, np.ndarray], links: bool = False) -> np.ndarray:
+  """The ridge model's (T, 49) design matrix of one prepared sequence (keys 'shape', 'angle'); with
+  `links` the links reading (key 'links', (T, L)) follows the geometric features, (T, 7 (7 + L))."""
+  x = geometric_features(example['shape'], example['angle'])
+  if links:
+    x = np.concatenate([x, np.asarray(example['links'], np.float64)], axis=1)
+  return history.causal_history(x)
 
 
 TRUTH_KEYS = ('q', 'force_true')
@@ -108,9 +118,10 @@ class Baselines:
   Build with `Baselines.fit(train_examples)`; `predict(example)` gives both predictions of a sequence.
   """
 
-  def __init__(self, median: np.ndarray, ridge):
+  def __init__(self, median: np.ndarray, ridge, ridge_links=None):
     self.median = median
     self.ridge = ridge
+    self.ridge_links = ridge_links
 
   @classmethod
   def fit(cls, examples: Sequence[Mapping[str, np.ndarray]]) -> 'Baselines':
@@ -118,13 +129,20 @@ class Baselines:
     if not examples:
       raise ValueError('no training sequences to fit the baselines on')
     median = np.median(np.concatenate([np.asarray(e['force'], np.float64) for e in examples]), axis=0)
-    return cls(median, fit_ridge([sequence_design(e) for e in examples], [e['force'] for e in examples]))
+    targets = [e['force'] for e in examples]
+    ridge_links = None
+    if all('links' in e for e in examples):
+      ridge_links = fit_ridge([sequence_design(e, links=True) for e in examples], targets)
+    return cls(median, fit_ridge([sequence_design(e) for e in examples], targets), ridge_links)
 
   def predict(self, example: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """{'median': (T, 2), 'ridge': (T, 2)} float64 force, N, of one sequence."""
+    """{'median': (T, 2), 'ridge': (T, 2)[, 'ridge_links': (T, 2)]} float64 force, N, of one sequence."""
     t = len(example['force']) if 'force' in example else len(example['angle'])
-    return {'median': np.broadcast_to(self.median, (t, 2)).copy(),
-            'ridge': self.ridge.predict(sequence_design(example))}
+    out = {'median': np.broadcast_to(self.median, (t, 2)).copy(),
+           'ridge': self.ridge.predict(sequence_design(example))}
+    if self.ridge_links is not None and 'links' in example:
+      out['ridge_links'] = self.ridge_links.predict(sequence_design(example, links=True))
+    return out
 
   @property
   def ridge_alpha(self) -> float:
@@ -136,6 +154,10 @@ def summary(m: dict) -> str:
   the network's MAE as a multiple of each."""
   b, r = m['baselines'], m['ratio']
   refs = ''
+  links = ''
+  if 'ridge_links' in b:
+    links = (f'\n  with the links reading (cforce.preprocess.links): ridge MAE {b["ridge_links"]["mae"]:.4f} N; '
+             f'network / that ridge {r["ridge_links"]:.2f}×')
   if 'oracle' in b:
     refs = (f'\n  references (simulator ground truth): true-configuration oracle MAE {b["oracle"]["mae"]:.4f} N, '
             f'sensor noise floor {b["noise_floor"]["mae"]:.4f} N; network / oracle {r["oracle"]:.2f}×, '
@@ -150,4 +172,4 @@ def summary(m: dict) -> str:
     verdict = 'beats the median but not the ridge baseline'
   return (f'  baselines on the same frames (fitted on the training split): median MAE {b["median"]["mae"]:.4f} N, '
           f'ridge MAE {b["ridge"]["mae"]:.4f} N\n'
-          f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}{refs}')
+          f'  network / median {r["median"]:.2f}×, network / ridge {r["ridge"]:.2f}× — {verdict}{links}{refs}')

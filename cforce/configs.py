@@ -117,9 +117,13 @@ def small(name: str) -> ml_collections.ConfigDict:
       width-16 ResNet18 per stream (random init: no weights to download);
     * networks that see the shape take the shape moments beside the tip angle (model.use_geometry), with
       their causal history (model.geometry_history) and a linear path to the output
-      (model.geometry_skip): random-init backbone features carry no usable geometry, and from a few dozen
+      (model.geometry_skip, started at the training split's ridge fit: model.geometry_skip_init):
+      random-init backbone features carry no usable geometry, and from a few dozen
       sequences the recurrent layers memorise them instead of learning the deflection relative to the
-      unloaded shape earlier in the sequence. Flow-only networks get none of this: they see flow alone;
+      unloaded shape earlier in the sequence. They also read the joints' bending off the tube's edges
+      (model.use_links, `cforce.preprocess.links`): on unseen simulator seeds a linear model on the
+      moments alone stays near twice the true-configuration oracle. Flow-only networks get none of
+      this: they see flow alone;
     * every layer scaled down (the only stream of a single-modality network gets the shape stream's
       sizes), weight decay and dropout: the paper's sizes learn a few dozen sequences by heart;
     * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, for every
@@ -139,7 +143,8 @@ def small(name: str) -> ml_collections.ConfigDict:
   m.backbone.depth = 18
   m.backbone.width = 16
   has_shape = 'shape' in m.modalities
-  m.use_geometry = m.geometry_history = m.geometry_skip = has_shape
+  m.use_geometry = m.geometry_history = m.geometry_skip = m.use_links = has_shape
+  m.geometry_skip_init = 'ridge' if has_shape else 'random'
   fused = len(m.modalities) > 1
   m.shape_dense, m.shape_layers = 32, (32, 16)
   m.flow_dense, m.flow_layers = (16, (16,)) if fused else (32, (32, 16))
@@ -165,7 +170,7 @@ def small(name: str) -> ml_collections.ConfigDict:
 
 # Fields added after runs were first saved, with the value an older run was trained with where that
 # differs from today's default: such a run resumes, evaluates and streams as it was trained.
-SAVED_BEFORE = {'model.standardize': False}
+SAVED_BEFORE = {'model.standardize': False, 'model.use_links': False, 'model.geometry_skip_init': 'random'}
 
 
 def complete(saved: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

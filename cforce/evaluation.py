@@ -46,6 +46,7 @@ from cforce.errors import ConfigError
 from cforce.io import atomic_write_text, to_json
 
 BASELINES = ('median', 'ridge')
+OPTIONAL = ('ridge_links',)  # only where the prepared data hold the links reading
 REFERENCES = ('oracle', 'noise_floor')  # only where the recordings have the simulator's ground truth
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred',
               *(f'f{a}_{b}' for b in BASELINES for a in 'xz'))
@@ -115,7 +116,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   result.update(split=split, checkpoint=str(checkpoint), step=int(step), network=config.model.name,
                 sequences=names)
   base_preds = baseline_predictions(data, indices)
-  columns = [b for b in BASELINES + REFERENCES if b in base_preds[0]]
+  columns = [b for b in BASELINES + OPTIONAL + REFERENCES if b in base_preds[0]]
   result['baselines'] = {}
   for b in columns:
     m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(target))
@@ -209,9 +210,9 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
       raise ConfigError(f'{path}: missing — run python -m cforce.evaluate --workdir {d} first')
     config = ckpt_lib.load_config(d)
     pred, target = read_predictions(path)
-    base = {b: read_predictions(path, b)[0] for b in BASELINES + REFERENCES if _has_column(path, b)}
+    base = {b: read_predictions(path, b)[0] for b in BASELINES + OPTIONAL + REFERENCES if _has_column(path, b)}
     runs.append((d, config, pred, target, base))
-  refs = [b for b in REFERENCES if all(b in r[4] for r in runs)]
+  refs = [b for b in OPTIONAL + REFERENCES if all(b in r[4] for r in runs)]
   header = ('| Run | Network | Fusion | Modality | MAE (N) | MSE (N²) | RMSE (N) | ' +
             ''.join(f'MAE / {b} | ' for b in BASELINES + tuple(refs)) +
             'Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |')
@@ -227,7 +228,7 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
     abs_errors[label] = np.abs(pred - target).ravel()
     net_rows.append(_table_row(label, row_labels(config), m, ratios))
     for b in BASELINES + tuple(refs):
-      kind = 'baseline' if b in BASELINES else 'reference'
+      kind = 'baseline' if b in BASELINES + OPTIONAL else 'reference'
       name = f'{b} {kind}' if shared else f'{label}: {b} {kind}'
       if name not in base_rows:
         base_rows[name] = _table_row(name, ('-', '-', 'train split'), base_m[b],

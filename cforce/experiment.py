@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from cforce import baselines
 from cforce import checkpoint as ckpt_lib
 from cforce import cli
 from cforce import losses
@@ -46,6 +47,7 @@ from cforce.models import features as features_lib
 from cforce.models import fusion as fusion_lib
 from cforce.models import resnet
 from cforce.models import temporal as temporal_lib
+from cforce.preprocess import history
 
 Batch = dict[str, np.ndarray]
 State = dict[str, Any]
@@ -159,18 +161,20 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
                         f'{info[field]}; prepare it again or point data.dir elsewhere')
   split = pipeline.make_split(examples, config.data, config.seed)
   mods = tuple(config.model.modalities)
-  geometry = bool(config.model.use_geometry)
+  geometry, links = bool(config.model.use_geometry), bool(config.model.use_links)
   if config.model.backbone.frozen:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
                                      cache_dir=config.data.features_dir or os.path.join(data_dir, 'features'),
                                      seed=config.seed)
-    items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry)
+    items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry,
+                                      links=links)
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
 
   def prepare(example):
-    return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry)
+    return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry,
+                                    links=links)
 
   return Data(examples, split, examples, prepare, info)
 
@@ -192,8 +196,32 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
     history_of = ('geometry',) * geometry + ('angle',) * bool(model_cfg.use_angle)
   items = data.items
   if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
-    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry) for i in data.split.train}
+    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(model_cfg.use_links))
+             for i in data.split.train}
   return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
+
+
+def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
+  """The starting kernel (7G, 2) and bias (2,) of the estimator's linear path (`geometry_skip`) under
+  model.geometry_skip_init='ridge': `cforce.baselines.fit_ridge` (grouped-CV strength) of the training
+  split's standardised force on the standardised history the path reads, with `stats` (from
+  `data_statistics`). None when the path starts at random."""
+  m = config.model
+  if m.geometry_skip_init != 'ridge' or stats is None:
+    return None
+  geometry = bool(m.use_geometry)
+  x, y = [], []
+  for i in data.split.train:
+    item = pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(m.use_links))
+    cols = ([np.asarray(item['geometry'], np.float64)] if geometry else []) + (
+        [np.deg2rad(np.asarray(item['angle'], np.float64))[:, None]] if m.use_angle else [])
+    h = history.causal_history(np.concatenate(cols, axis=1))
+    x.append((h - stats['history_mean']) / stats['history_std'])
+    y.append((np.asarray(item['force'], np.float64) - stats['force_mean']) / stats['force_std'])
+  fit = baselines.fit_ridge(x, y)
+  scaler, ridge = fit.steps[0][1], fit.steps[1][1]
+  coef = ridge.coef_ / scaler.scale_  # (2, 7G): back from scikit-learn's own standardisation
+  return {'kernel': coef.T.astype(np.float32), 'bias': (ridge.intercept_ - coef @ scaler.mean_).astype(np.float32)}
 
 
 def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None,

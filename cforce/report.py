@@ -34,6 +34,7 @@ from cforce.io import atomic_write_text, to_json
 from cforce.errors import ConfigError
 
 BASELINES = ('median', 'ridge')
+OPTIONAL = ('ridge_links',)  # present where the prepared data held the links reading
 REFERENCES = ('oracle', 'noise_floor')  # present where the recordings had the simulator's ground truth
 AXES = metrics_lib.AXES
 
@@ -108,7 +109,7 @@ def table_iv(rows: Sequence[tuple[str, tuple[str, str, str], Sequence[Mapping]]]
   Each fold's metrics must hold 'baselines' (cforce.evaluation writes them); the median and ridge
   baselines of the first row's folds close the table. The ratios divide mean MAEs over the folds.
   """
-  refs = tuple(b for b in REFERENCES if all(b in m['baselines'] for _, _, fm in rows for m in fm))
+  refs = tuple(b for b in OPTIONAL + REFERENCES if all(b in m['baselines'] for _, _, fm in rows for m in fm))
   columns = BASELINES + refs
   header = TABLE_IV_HEADER + ''.join(f' MAE / {b} |' for b in refs)
   lines = [header, '|' + '---|' * (13 + len(refs))]
@@ -119,7 +120,7 @@ def table_iv(rows: Sequence[tuple[str, tuple[str, str, str], Sequence[Mapping]]]
                  + f' | {" | ".join(ratios)} |')
   for b in columns:
     per_fold = [m['baselines'][b] for m in rows[0][2]]
-    kind = 'baseline' if b in BASELINES else 'reference'
+    kind = 'baseline' if b in BASELINES + OPTIONAL else 'reference'
     what = 'training split' if b != 'noise_floor' else 'true force'
     lines.append(f'| {b} {kind} | - | - | {what} | ' + ' | '.join(metric_columns(per_fold)) +
                  ' | ' + ' | '.join('1.00' if b == o else '-' for o in columns) + ' |')

@@ -85,7 +85,8 @@ def preprocess_params(workdir: pathlib.Path, config) -> dict[str, Any]:
 def _one_step_batch(config, params: Mapping[str, Any], in_dims: Mapping[str, int]) -> dict[str, np.ndarray]:
   """A (1, 1) batch of zeros with the shapes the network reads."""
   s = int(params['image_size'])
-  batch = {'angle': np.zeros((1, 1), np.float32), 'geometry': np.zeros((1, 1, 6), np.float32),
+  batch = {'angle': np.zeros((1, 1), np.float32),
+           'geometry': np.zeros((1, 1, estimator.geometry_width(config.model)), np.float32),
            'mask': np.ones((1, 1), bool)}
   for m in config.model.modalities:
     if config.model.backbone.frozen:
@@ -143,7 +144,7 @@ def stream_stages(run: Run, extra: Sequence[str] = ()) -> tuple[str, ...]:
   the shape image and the tip angle), and those that `extra` outputs need."""
   wanted = list(extra)
   if 'shape' in run.config.model.modalities:
-    wanted += ['shape', 'angle']
+    wanted += ['shape', 'angle'] + ['links'] * bool(run.config.model.use_links)
   if 'flow' in run.config.model.modalities:
     wanted += ['flow']
   return stages_lib.needed(stages_lib.names_of(run.params), wanted)
@@ -206,10 +207,13 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
   if 'shape' in cfg.model.modalities:
     raw['shape'] = np.asarray(out['shape'])
     batch['angle'] = np.full((1, 1), out['angle'], np.float32)
-    batch['geometry'] = moments.shape_moments(raw['shape'][None])[None]
+    geometry = moments.shape_moments(raw['shape'][None])
+    if cfg.model.use_links:
+      geometry = np.concatenate([geometry, np.asarray(out['links'], np.float32)[None]], axis=-1)
+    batch['geometry'] = geometry[None]
   else:
     batch['angle'] = np.zeros((1, 1), np.float32)
-    batch['geometry'] = np.zeros((1, 1, 6), np.float32)
+    batch['geometry'] = np.zeros((1, 1, estimator.geometry_width(cfg.model)), np.float32)
   if 'flow' in cfg.model.modalities:
     state['flow_ring'] = np.concatenate([state['flow_ring'][1:], np.asarray(out['flow'])[None]])
     raw['flow'] = np.concatenate(list(state['flow_ring']), axis=-1)  # (S, S, 2L), oldest first

@@ -107,7 +107,8 @@ def make_programs(config: ml_collections.ConfigDict, data: experiment.Data,
   model = experiment.build_model(config)
   tx = training.make_optimizer(config, epochs * steps_per_epoch)
   _, first = experiment.batches_of(data, data.split.train[:1], config)
-  state0 = training.init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  stats = experiment.data_statistics(data, config)
+  state0 = training.init_state(config, model, tx, next(first), stats, experiment.linear_start(data, config, stats))
   step = training.make_train_step(model, tx, config)
   predict = experiment.make_predict(model, config)
   if vmapped:

@@ -85,13 +85,15 @@ def duration(config, num_train: int) -> tuple[int, int]:
 
 
 def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
-               stats: Mapping[str, np.ndarray] | None = None) -> State:
-  """The training state before the first step, a pure function of config.seed (and `stats`).
+               stats: Mapping[str, np.ndarray] | None = None,
+               linear: Mapping[str, np.ndarray] | None = None) -> State:
+  """The training state before the first step, a pure function of config.seed (and `stats`, `linear`).
 
   {'params', 'opt_state', 'step', 'rng'} plus
   'model_state': the estimator's `stats` collection (`stats`, e.g. from `data_statistics`, replacing
   its identity initialisation; entries the model does not read, such as the tip angle's for a
   flow-only network, are left out) and BatchNorm statistics when the model has any.
+  `linear`: the linear path's starting kernel and bias (`experiment.linear_start`), else Flax's.
   """
   key = jax.random.PRNGKey(config.seed)
   k_params, k_dropout = jax.random.split(jax.random.fold_in(key, 0))
@@ -104,6 +106,10 @@ def init_state(config, model, tx: optax.GradientTransformation, batch: Batch,
     stats = {k: v for k, v in stats.items() if k in variables.get('stats', {})}
     ckpt_lib.check_same_tree(stats, variables.get('stats', {}), 'input statistics')
     variables['stats'] = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
+  if linear is not None:
+    start = {k: jnp.asarray(v, jnp.float32) for k, v in linear.items()}
+    ckpt_lib.check_same_tree(start, params['geometry_skip'], 'linear path start')
+    params = {**params, 'geometry_skip': start}
   if not config.model.backbone.frozen:
     params, variables = load_backbone_weights(config, params, variables)
   state = {
@@ -326,7 +332,8 @@ def update_progress(progress: Mapping, val: float, epoch: int, patience: int) ->
 def create_state(config, workdir: pathlib.Path, model, tx, data: experiment.Data, ckpts) -> tuple[State, dict]:
   """(device state, progress): fresh, or the latest checkpoint's."""
   _, first = experiment.batches_of(data, data.split.train[:1], config)
-  state = init_state(config, model, tx, next(first), experiment.data_statistics(data, config))
+  stats = experiment.data_statistics(data, config)
+  state = init_state(config, model, tx, next(first), stats, experiment.linear_start(data, config, stats))
   progress = new_progress()
   if ckpts.latest_step() is not None:
     saved, step = ckpts.restore({**state, **_progress_arrays(progress)}, 'latest')

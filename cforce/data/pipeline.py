@@ -229,9 +229,10 @@ def stack_flow(flow: np.ndarray, flow_stack: int) -> np.ndarray:
 def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str], *,
                     flow_stack: int = 1,
                     features: Mapping[str, np.ndarray] | None = None,
-                    geometry: bool = False) -> dict[str, np.ndarray]:
+                    geometry: bool = False, links: bool = False) -> dict[str, np.ndarray]:
   """The per-sequence arrays a model reads: modality inputs, `angle` (T,), `force` (T, 2), and with
-  `geometry` the shape moments (T, 6) (`cforce.preprocess.moments`).
+  `geometry` the shape moments (T, 6) (`cforce.preprocess.moments`), followed with `links` by the
+  'links' stage's output (T, L) (`cforce.preprocess.links`: the joints' bending and the tissue angle).
 
   Images stay uint8 (normalised inside the jitted step); flow is stacked over `flow_stack` steps.
   With `features` ({modality: (T, F) float32}) the cached backbone features replace the images.
@@ -241,6 +242,11 @@ def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str]
   if geometry:
     from cforce.preprocess import moments  # pylint: disable=g-import-not-at-top
     out['geometry'] = moments.shape_moments(example['shape'])
+    if links:
+      if 'links' not in example:
+        raise ConfigError("model.use_links: the prepared dataset has no 'links' (its pipeline lacks the links "
+                          "stage; prepare it again with the default stages)")
+      out['geometry'] = np.concatenate([out['geometry'], np.asarray(example['links'], np.float32)], axis=-1)
   for m in modalities:
     if features is not None:
       out[m] = np.asarray(features[m], np.float32)

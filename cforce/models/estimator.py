@@ -40,6 +40,9 @@ Inputs and units:
   moments add the deflection of the whole distal section in the same way, which backbones without
   pretrained weights do not extract (random-init ResNet features predict force no better than the
   median even through a ridge model with history).
+  With `model.use_links` the 'links' stage's reading follows the moments in inputs['geometry']
+  (B, T, 6 + L): the bending of the section's joints read off the tube's sub-pixel edges and the
+  tissue angle (`cforce.preprocess.links`, L = 4), the configuration that the moments only blur.
   With `model.geometry_history` these geometric signals (moments, then angle) enter with their causal
   history instead (`cforce.preprocess.history`: differences to the previous 1–3 frames, to the running
   max and min, and to the sequence's first frame), 7× as many inputs: the force shows as the
@@ -48,15 +51,18 @@ Inputs and units:
   causal, so it needs whole sequences from their first frame (not `train.window`).
   With `model.geometry_skip` a linear path from the (standardised) geometric inputs joins the output
   Dense(2) — a wide-and-deep head, so the network starts from what a linear model of them explains.
+  With `model.geometry_skip_init='ridge'` that path starts at the ridge fit of the training split
+  (`cforce.experiment.linear_start`) instead of at random: the network learns what the linear model
+  misses, rather than first having to find the linear model with Adam in a thousand noisy steps.
 
 Standardisation (the `stats` collection): the network z-scores what it is given and un-scores what it
 outputs with fixed statistics that are part of its variables, so a checkpoint carries them and nobody
 can evaluate or stream a run with other ones:
   stats/angle_mean, angle_std    ()  of the tip angle in rad
   stats/{modality}_mean, _std    (F,) of cached backbone features (frozen backbones only)
-  stats/geometry_mean, _std      (6,) of the shape moments (`model.use_geometry`)
+  stats/geometry_mean, _std      (6,) of the shape moments (`model.use_geometry`), (6 + L,) with links
   stats/history_mean, _std       (7G,) of the geometric inputs' history instead of the two above
-                                 (`model.geometry_history`; G = 6·use_geometry + use_angle)
+                                 (`model.geometry_history`; G = (6 + L·use_links)·use_geometry + use_angle)
   stats/force_mean, force_std    (2,) N; the output is force_mean + force_std · Dense(2)(...)
 `init` sets them to the identity (mean 0, std 1); the trainer overwrites them with the training split's
 statistics (`cforce.data.pipeline.input_statistics`) when `model.standardize` is True. They matter: the
@@ -93,7 +99,7 @@ from cforce.errors import ConfigError
 from cforce.models import fusion as fusion_lib
 from cforce.models import resnet
 from cforce.models import temporal as temporal_lib
-from cforce.preprocess import history
+from cforce.preprocess import history, links, moments
 
 Array = jax.Array
 
@@ -144,8 +150,12 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.flow_dense = row.get('flow_dense', 1024)
   cfg.use_angle = 'shape' in row['modalities']
   cfg.use_geometry = False  # the shape moments (cforce.preprocess.moments) beside the angle
+  cfg.use_links = False  # the joints' bending and the tissue angle (cforce.preprocess.links) after the moments
   cfg.geometry_history = False  # angle and moments with their causal history (cforce.preprocess.history)
   cfg.geometry_skip = False  # a linear path from the geometric inputs to the output
+  # where that path starts: 'random' (Flax's initialiser) or 'ridge' (the ridge fit of the training
+  # split's force on the same standardised inputs, `cforce.experiment.linear_start`; with history)
+  cfg.geometry_skip_init = 'random'
   cfg.shape_layers = row.get('shape_layers', (512, 256, 64))
   cfg.flow_layers = row.get('flow_layers', (256, 64))
   # The built-in temporal blocks' own sub-configs (model.transformer.*), with their defaults; a block
@@ -160,6 +170,14 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.dropout = 0.0
   cfg.standardize = True  # inputs and targets z-scored with the training split's statistics
   return cfg
+
+
+SKIP_INITS = ('random', 'ridge')
+
+
+def geometry_width(model_cfg: ml_collections.ConfigDict) -> int:
+  """G of inputs['geometry'] (B, T, G): the 6 shape moments, then the links stage's reading."""
+  return len(moments.NAMES) + (links.num_features() + 1) * bool(model_cfg.use_links)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,11 +276,19 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
   use_geometry = bool(model_cfg.use_geometry)
   _check(not use_geometry or 'shape' in modalities, 'use_geometry', 'the shape moments join the shape '
          f'stream, which {modalities} lacks')
+  use_links = bool(model_cfg.use_links)
+  _check(not use_links or use_geometry, 'use_links', 'the link readings join the shape moments: needs '
+         'model.use_geometry')
   geometry_history = bool(model_cfg.geometry_history)
   geometry_skip = bool(model_cfg.geometry_skip)
+  _check(model_cfg.geometry_skip_init in SKIP_INITS, 'geometry_skip_init',
+         f'{model_cfg.geometry_skip_init!r} is not one of {", ".join(SKIP_INITS)}')
+  _check(model_cfg.geometry_skip_init != 'ridge' or (geometry_skip and geometry_history), 'geometry_skip_init',
+         "'ridge' needs model.geometry_skip and model.geometry_history")
   for field, on in (('geometry_history', geometry_history), ('geometry_skip', geometry_skip)):
     _check(not on or use_angle or use_geometry, field, 'needs geometric inputs (use_angle or use_geometry)')
-  n_geometric = (int(use_angle) + 6 * int(use_geometry)) * (len(history.NAMES) if geometry_history else 1)
+  n_geometric = ((int(use_angle) + geometry_width(model_cfg) * int(use_geometry)) *
+                 (len(history.NAMES) if geometry_history else 1))
   frozen = bool(model_cfg.backbone.frozen)
   streams = []
   for m in modalities:

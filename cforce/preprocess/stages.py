@@ -16,7 +16,7 @@ frames before the electrode is first found with its first reading, a look-ahead 
 cannot make).
 
 Stages are registered by name (`register`); a pipeline is an ordered tuple of names (`DEFAULT`:
-vibe, shape, tip_angle, flow), recorded in the dataset's parameters (`params['stages']`). Each
+vibe, shape, tip_angle, links, flow; `PAPER`, the paper's, lacks the links), recorded in the dataset's parameters (`params['stages']`). Each
 stage's own parameters live under its name in those parameters. A new stage is one module (its
 function), one `register` call and its name in the pipeline.
 
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import math
 import zlib
 from typing import Any, Callable, Mapping, Sequence
 
@@ -40,7 +41,7 @@ import numpy as np
 from cforce import registry
 from cforce.data import dataset
 from cforce.errors import ConfigError, RecordingError
-from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1
+from cforce.preprocess import flow_encoding, links, shape, tip_angle, tvl1
 from cforce.preprocess import frames as frames_lib
 
 KEY_CHUNK = 4096  # per-frame PRNG keys are split in chunks of this many (any sequence length)
@@ -81,12 +82,13 @@ class Stage:
 
 
 REGISTRY: registry.Registry[Stage] = registry.Registry('preprocessing stage', 'stages')
-DEFAULT = ('vibe', 'shape', 'tip_angle', 'flow')
+PAPER = ('vibe', 'shape', 'tip_angle', 'flow')
+DEFAULT = ('vibe', 'shape', 'tip_angle', 'links', 'flow')
 
 
 def names_of(params: Mapping[str, Any]) -> tuple[str, ...]:
-  """The pipeline of a dataset's parameter record (records from before it was recorded: `DEFAULT`)."""
-  return tuple(params.get('stages', DEFAULT))
+  """The pipeline of a dataset's parameter record (records from before it was recorded: `PAPER`)."""
+  return tuple(params.get('stages', PAPER))
 
 
 register = REGISTRY.register
@@ -248,6 +250,24 @@ def _tip_finish(stacked):
   return {**stacked, 'angle': angle}
 
 
+def _links_init(ctx: Context):
+  return {'tissue': float(ctx.meta['tissue_angle_deg']), 'scale': float(ctx.meta['mm_per_px']), 'last': None}
+
+
+def _links_step(state, inputs):
+  tip, frame = inputs['tip'], inputs['frame']
+  values, ok = links.read(frame, np.asarray(tip.centroid_xy, np.float64), float(tip.axis_deg), bool(tip.valid),
+                          state['tissue'], state['scale'])
+  filled, last = links.carry_forward(values, ok, state['last'])
+  out = np.concatenate([filled, [math.radians(state['tissue'])]]).astype(np.float32)
+  return {**state, 'last': last}, {'links': out, 'links_ok': np.concatenate([ok, [True]])}
+
+
+def _links_finish(stacked):
+  """Offline, frames before an entry is first read take its first reading (live: 0 until then)."""
+  return {**stacked, 'links': links.fill_leading(stacked['links'], stacked['links_ok'])}
+
+
 def _flow_init(ctx: Context):
   p = ctx.params
   h, w = ctx.frame_hw
@@ -275,4 +295,8 @@ register(Stage('shape', _shape_init, _shape_step, needs=('mask',),
                features={'shape': dataset.DEFAULT_FEATURES['shape']}))
 register(Stage('tip_angle', _tip_init, _tip_step, finish=_tip_finish, transient=('angle_valid', 'tip'),
                features={'angle': dataset.DEFAULT_FEATURES['angle']}))
+register(Stage('links', _links_init, _links_step, needs=('tip',), finish=_links_finish, transient=('links_ok',),
+               features={'links': FeatureSpec(lambda s: (links.num_features() + 1,), np.float32,
+                                              'link bending (cforce.preprocess.links) and the tissue '
+                                              'angle, radians')}))
 register(Stage('flow', _flow_init, _flow_step, group='flow', features={'flow': dataset.DEFAULT_FEATURES['flow']}))

@@ -8,7 +8,12 @@ The scene has four layers, back to front:
   2. the stage layer: the Ecoflex phantom slab (pink, speckled) on its angled adapter and the stage
      plate, which touch the bottom border; the layer translates upward with the stage;
   3. the catheter: a dark polymer tube 2 mm (6 Fr) wide with cylindrical shading, a bright metal
-     4 mm × 2 mm tip electrode and 1 mm ring electrodes proximal to it;
+     4 mm × 2 mm tip electrode and 1 mm ring electrodes proximal to it. The tube's and the tip
+     electrode's coverage of each pixel comes from the pixel centre's exact distance to the
+     centreline (signed distance to the electrode's outline), so their edges sit where the geometry
+     puts them at any orientation and sub-pixel phase, as a camera images them; rasterising the tube
+     as an antialiased thick line instead tilts straight stretches by a few hundredths of a degree,
+     the size of the joint motions the force shows in;
   4. the static sheath, entering from the right border, which hides the catheter inside it.
 Then a slow global illumination drift (gain within ±1.5 %) and Gaussian sensor noise (σ = 2 levels,
 truncated at ±2.9σ).
@@ -28,6 +33,7 @@ import statistics
 
 import cv2
 import numpy as np
+import scipy.spatial
 
 WIDTH, HEIGHT = 640, 480
 TUBE_MM = 2.0
@@ -258,6 +264,15 @@ def _segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
   return a + u * (b - a)
 
 
+def _densify(points: np.ndarray, step: float) -> np.ndarray:
+  """A polyline resampled at most `step` apart (linear), so a nearest-vertex distance is the
+  distance to the line within step² / (8 r)."""
+  seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+  s = np.concatenate([[0.0], np.cumsum(seg)])
+  at = np.linspace(0.0, s[-1], max(2, int(math.ceil(s[-1] / step)) + 1))
+  return np.stack([np.interp(at, s, points[:, 0]), np.interp(at, s, points[:, 1])], axis=1)
+
+
 def _arc_slice(curve: np.ndarray, s: np.ndarray, s0: float, s1: float) -> np.ndarray:
   idx = np.nonzero((s >= s0) & (s <= s1))[0]
   if idx.size < 2:
@@ -319,55 +334,56 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   h, w = max(1, y1 - y0), max(1, x1 - x0)
   shift = np.array([x0, y0], np.float64)
 
-  def fill(poly_world, supersample: int = 1):
-    # OpenCV's antialiased fill biases a 40-px rectangle's orientation by up to ~1°; the tip
-    # electrode, whose angle is measured, is rasterised at 4× with area averaging instead.
-    k = supersample
-    pts = (to_px(poly_world, mm_per_px) - shift) * k + 0.5 * (k - 1)
-    if k == 1:
-      cov = np.zeros((h, w), np.uint8)
-      cv2.fillPoly(cov, [_fixed(pts)], 255, cv2.LINE_AA, _SUB)
-      return cov
-    big = np.zeros((h * k, w * k), np.uint8)
-    cv2.fillPoly(big, [_fixed(pts)], 255, cv2.LINE_8, _SUB)
-    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+  def fill(poly_world):
+    cov = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(cov, [_fixed(to_px(poly_world, mm_per_px) - shift)], 255, cv2.LINE_AA, _SUB)
+    return cov
 
-  # Tube: a thick antialiased polyline ending inside the tip electrode (its cap is hidden there).
-  tube_pts = curve[s_from_tip >= 2.6]
-  tube = np.zeros((h, w), np.uint8)
-  thick = max(1, int(round(TUBE_MM / mm_per_px)))
-  cv2.polylines(tube, [_fixed(to_px(tube_pts, mm_per_px) - shift)], False, 255, thick, cv2.LINE_AA, _SUB)
-  # Tip electrode: 4 mm × 2 mm with slightly rounded distal corners.
-  nrm = np.array([-tip_dir[1], tip_dir[0]])
-  rc = 0.35
-  corner = []
-  for sign in (1.0, -1.0):
-    c0 = tip - rc * tip_dir + sign * (1.0 - rc) * nrm
-    angs = np.linspace(0, math.pi / 2, 5)
-    arc = [c0 + rc * (math.cos(t) * tip_dir + math.sin(t) * sign * nrm) for t in angs]
-    corner.append(arc if sign > 0 else arc[::-1])
-  base = tip - TIP_ELECTRODE_MM * tip_dir
-  electrode_poly = np.array([base + nrm] + corner[0][::-1] + corner[1][::-1] + [base - nrm])
-  electrode = fill(electrode_poly, supersample=4)
-  rings = np.zeros((h, w), np.uint8)
+  # Pixel centres of the ROI in px of the image.
+  gx, gy = np.meshgrid(np.arange(x0, x0 + w, dtype=np.float64), np.arange(y0, y0 + h, dtype=np.float64))
+  # Tube: coverage from each pixel's exact distance to the centreline, clip(r − d + ½, 0, 1), the
+  # area of a pixel under a straight edge along an image axis and unbiased at any orientation and
+  # sub-pixel phase (OpenCV's antialiased thick lines and fills step with the phase of an edge near
+  # an axis, a shape error of a few hundredths of a degree per link that no camera makes). The tube
+  # ends inside the tip electrode (its cap is hidden there).
+  tube_px = _densify(to_px(curve[s_from_tip >= 2.6], mm_per_px), 0.15)
+  near = np.zeros((h, w), np.uint8)  # only pixels near the tube are queried
+  cv2.polylines(near, [_fixed(tube_px - shift)], False, 1, int(math.ceil(2 * r_px)) + 5, cv2.LINE_8, _SUB)
+  iy, ix = np.nonzero(near)
+  d_tube = np.full((h, w), r_px + 2.0)
+  if len(iy):
+    d, _ = scipy.spatial.cKDTree(tube_px).query(np.stack([ix + x0, iy + y0], 1).astype(np.float64),
+                                                distance_upper_bound=r_px + 2.0)
+    d_tube[iy, ix] = np.minimum(d, r_px + 2.0)
+  tube = np.clip(r_px - d_tube + 0.5, 0.0, 1.0)
+  # Tip electrode: 4 mm × 2 mm with slightly rounded distal corners, coverage from its signed
+  # distance in the same way; u along the tip's axis from the electrode's centre, v across it.
+  centre = to_px(tip - 0.5 * TIP_ELECTRODE_MM * tip_dir, mm_per_px)
+  axis = np.array([tip_dir[0], -tip_dir[1]])  # world y up -> image y down
+  u = ((gx - centre[0]) * axis[0] + (gy - centre[1]) * axis[1]) * mm_per_px
+  v = np.abs(-(gx - centre[0]) * axis[1] + (gy - centre[1]) * axis[0]) * mm_per_px
+  half_l, half_w, rc = 0.5 * TIP_ELECTRODE_MM, 0.5 * TUBE_MM, 0.35
+  box = np.maximum(np.abs(u) - half_l, v - half_w)
+  corner = (u > half_l - rc) & (v > half_w - rc)
+  sdf = np.where(corner, np.hypot(u - (half_l - rc), v - (half_w - rc)) - rc, box)
+  electrode = np.clip(0.5 - sdf / mm_per_px, 0.0, 1.0)
+  rings = np.zeros((h, w), np.float32)
   for r0, r1 in RINGS_FROM_TIP_MM:
     sub = _arc_slice(curve, s_from_tip, r0, r1)[::-1]
-    band = fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02))
+    band = fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02)).astype(np.float32) / 255.0
     rings = np.maximum(rings, np.minimum(band, tube))
-  alpha = np.maximum(tube, electrode).astype(np.float32) / 255.0
-  metal = np.maximum(electrode, rings).astype(np.float32) / 255.0
+  alpha = np.maximum(tube, electrode).astype(np.float32)
+  metal = np.maximum(electrode, rings).astype(np.float32)
 
-  # Cylindrical shading from the distance to the silhouette edge.
-  inside = (alpha >= 0.5).astype(np.uint8)
-  dist = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-  off = np.clip((r_px - dist + 0.5) / r_px, 0.0, 1.0)
+  # Cylindrical shading from the distance to the tube's (or the electrode's) axis.
+  off = np.clip(np.where(electrode > 0, v / mm_per_px, d_tube) / r_px, 0.0, 1.0)
   nz = np.sqrt(1.0 - off * off)[..., None]
   tube_rgb = _TUBE_RGB * (0.55 + 0.45 * nz) + _TUBE_SPEC * nz ** 10
   metal_rgb = _METAL_RGB + _METAL_SPEC * nz ** 3
   m = metal[..., None]
   rgb = tube_rgb * (1 - m) + metal_rgb * m
   return CatheterImage(box=(x0, y0, x1, y1), rgb=rgb.astype(np.float32), alpha=alpha,
-                       electrode=electrode.astype(np.float32) / 255.0)
+                       electrode=electrode.astype(np.float32))
 
 
 def stage_view(scene: Scene, stage_mm: float) -> tuple[np.ndarray, np.ndarray]:
