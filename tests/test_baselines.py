@@ -56,3 +56,29 @@ def test_ridge_recovers_a_force_of_the_deflection():
   np.testing.assert_allclose(fitted.median, np.median(np.concatenate([e['force'] for e in train]), 0))
   mae_ridge, mae_median = np.abs(ridge - y).mean(), np.abs(median - y).mean()
   assert mae_ridge < 0.1 * mae_median
+
+
+def test_ridge_links_reads_the_links_and_only_where_they_are():
+  """Force = k · (a links entry now − at the first frame), the shape standing still: ridge_links
+  finds it on held-out sequences and the plain ridge cannot; without 'links' there is no ridge_links."""
+  rng = np.random.default_rng(3)
+
+  def sequence(with_links=True):
+    t = 25
+    bend = np.cumsum(rng.normal(0, 0.01, size=t))
+    reading = np.stack([bend, rng.normal(0, 0.01, t), np.full(t, 0.2), np.full(t, -0.3)], 1).astype(np.float32)
+    fx = 3.0 * (bend - bend[0])
+    e = {'shape': np.full((t, 16, 16, 3), 90, np.uint8), 'angle': np.zeros(t, np.float32),
+         'force': np.stack([fx, -0.5 * fx], 1).astype(np.float32)}
+    if with_links:
+      e['links'] = reading
+    return e
+
+  train, test = [sequence() for _ in range(12)], [sequence() for _ in range(4)]
+  fitted = baselines.Baselines.fit(train)
+  y = np.concatenate([e['force'] for e in test])
+  preds = [fitted.predict(e) for e in test]
+  mae = {k: np.abs(np.concatenate([p[k] for p in preds]) - y).mean() for k in ('ridge', 'ridge_links')}
+  assert mae['ridge_links'] < 0.1 * mae['ridge']
+  plain = baselines.Baselines.fit([sequence(False) for _ in range(6)])
+  assert set(plain.predict(sequence(False))) == {'median', 'ridge'}

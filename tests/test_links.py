@@ -117,12 +117,18 @@ def test_live_filling_keeps_the_last_reading_and_offline_fills_the_start():
 
 
 def _truth(joints, tissue_deg):
-  """The descriptor of the simulator's joint chain (sheath exit, base, J1, J2, J3, tip end)."""
-  head = [math.degrees(math.atan2(-(joints[b] - joints[a])[1], (joints[b] - joints[a])[0]))
-          for a, b in ((5, 4), (4, 3), (3, 2))]
-  attitude = _wrap_deg(head[2] - tissue_deg)
-  attitude = attitude - 180.0 if attitude > 90 else attitude + 180.0 if attitude <= -90 else attitude
-  return np.array([_wrap_deg(head[0] - head[1]), _wrap_deg(head[1] - head[2]), attitude])
+  """The descriptor of the simulator's joint chain (sheath exit, base, J1, J2, J3, tip end), degrees."""
+  return np.degrees(np.concatenate([links.true_reading(joints), [links.true_attitude(joints, tissue_deg)]]))
+
+
+def test_true_reading_of_a_known_chain():
+  """Joint chain headings 30°, 20°, 12° (proximal direction of electrode, link 2, link 1), tissue −15°:
+  bends 10° and 8°, attitude 27°."""
+  pts = [np.zeros(2)]
+  for hd in (12.0, 12.0, 12.0, 20.0, 30.0):  # built from the sheath exit towards the tip: reversed
+    pts.append(pts[-1] - 50.0 * np.array([math.cos(math.radians(hd)), -math.sin(math.radians(hd))]))
+  np.testing.assert_allclose(np.degrees(links.true_reading(np.array(pts))), [10.0, 8.0], atol=1e-9)
+  assert abs(math.degrees(links.true_attitude(np.array(pts), -15.0)) - 27.0) < 1e-9
 
 
 def test_simulated_frames_against_the_true_joint_chain(tmp_path):

@@ -51,7 +51,7 @@ def test_references_on_simulated_recordings(simulated_small):
   assert truth is not None and all(len(t['q']) == len(e['force']) for t, e in zip(truth, examples))
   preds = evaluation.baseline_predictions(data, list(split.test))
   for p, i in zip(preds, split.test):
-    assert set(p) == {'median', 'ridge', 'oracle', 'noise_floor'}
+    assert set(p) == {'median', 'ridge', 'ridge_links', 'oracle', 'noise_floor'}  # the default pipeline reads the links
     np.testing.assert_array_equal(p['noise_floor'], truth[i]['force_true'])
   target = np.concatenate([examples[i]['force'] for i in split.test])
   floor = np.abs(np.concatenate([p['noise_floor'] for p in preds]) - target).mean()
@@ -62,4 +62,4 @@ def test_references_on_simulated_recordings(simulated_small):
   # A dataset whose recordings lack the ground truth has no references.
   data_elsewhere = experiment.Data(examples, split, examples, None, {**info, 'raw_dir': str(root / 'nowhere')})
   assert evaluation.ground_truth(data_elsewhere) is None
-  assert set(evaluation.baseline_predictions(data_elsewhere, [3])[0]) == {'median', 'ridge'}
+  assert set(evaluation.baseline_predictions(data_elsewhere, [3])[0]) == {'median', 'ridge', 'ridge_links'}

@@ -445,3 +445,31 @@ def test_early_stopping_bookkeeping_is_a_host_function():
   assert p['bad_epochs'] == 3 and p['stopped']
   q, _ = training.update_progress({**p, 'stopped': False}, 0.9, 9, patience=0)
   assert not q['stopped']
+
+
+def test_the_linear_path_starts_at_the_ridge_fit(data_dir):
+  """model.geometry_skip_init='ridge': the linear path's start, applied to the standardised history
+  and un-standardised, predicts what `baselines.fit_ridge` on the raw history predicts (the ridge
+  model standardises its inputs itself, so the two are the same model), and init_state puts it in
+  place; 'random' leaves Flax's initialiser."""
+  from cforce import baselines  # pylint: disable=g-import-not-at-top
+  config = experiment.resolve_config(_config(data_dir))
+  config.model.use_geometry = config.model.geometry_history = config.model.geometry_skip = True
+  config.model.geometry_skip_init = 'ridge'
+  data = experiment.load_data(config)
+  stats = experiment.data_statistics(data, config)
+  start = experiment.linear_start(data, config, stats)
+  raw = [history.causal_history(np.concatenate([moments.shape_moments(data.examples[i]['shape']),
+                                                np.deg2rad(data.examples[i]['angle'])[:, None]], 1).astype(np.float64))
+         for i in data.split.train]
+  ridge = baselines.fit_ridge(raw, [data.examples[i]['force'] for i in data.split.train])
+  x = np.concatenate(raw)
+  ours = stats['force_mean'] + stats['force_std'] * (((x - stats['history_mean']) / stats['history_std']) @ start['kernel']
+                                                      + start['bias'])
+  np.testing.assert_allclose(ours, ridge.predict(x), rtol=1e-4, atol=1e-5)
+  model, tx = experiment.build_model(config), training.make_optimizer(config, 100)
+  batch = next(experiment.batches_of(data, data.split.train[:2], config)[1])
+  state = training.init_state(config, model, tx, batch, stats, start)
+  np.testing.assert_array_equal(state['params']['geometry_skip']['kernel'], start['kernel'])
+  config.model.geometry_skip_init = 'random'
+  assert experiment.linear_start(data, config, stats) is None

@@ -23,6 +23,9 @@ Reading (one frame):
      one link) gets the orientation of a robust line fit to its centre points (principal axis,
      points beyond 3 robust σ from the line dropped, three rounds).
 
+The electrode's own axis is the mean of its moments' axis (`tip_angle`) and the line through the
+centres of its sub-pixel edges (the same profiles, bright run, between `ELECTRODE_SPAN_MM`).
+
 Descriptor (`read`, K windows -> K + 1 values, radians): the electrode's bending against window 0,
 window k−1's against window k, and window K−1's orientation relative to the tissue folded into
 (−π/2, π/2] (the section's overall attitude, as the tip angle is the electrode's). Counter-clockwise
@@ -57,6 +60,8 @@ MAX_GAP_MM = 2.0               # the trace ends after this long without a tube c
 MIN_CONTRAST = 30.0            # gray levels between the tube and the scene on each side
 WIDTH_TOLERANCE = 0.25         # a dark run whose width is off TUBE_MM by more than this fraction is not the tube
 MIN_POINTS = 4
+MIN_COVERAGE = 0.4               # of a window's length where the tube must be found
+ELECTRODE_SPAN_MM = (-1.3, 1.5)  # of the electrode's centroid, proximal positive: its straight sides
 EDGE_REACH_PX = 1.0            # each edge is placed by the ramp's area within this of its crossing
 OUTLIER_SIGMAS = 3.0
 
@@ -243,6 +248,22 @@ def refine(gray: np.ndarray, points: np.ndarray, arcs: np.ndarray, mm_per_px: fl
   return (base + centre[:, None] * normal)[ok], s[ok]
 
 
+def electrode_axis(gray: np.ndarray, centroid_xy: np.ndarray, direction: np.ndarray, mm_per_px: float,
+                   span_mm: tuple[float, float] = ELECTRODE_SPAN_MM) -> float:
+  """The tip electrode's proximal direction atan2(−dy, dx), rad, from a line through the centres of
+  its sub-pixel edges (the bright run across profiles every FINE_STEP_MM between `span_mm` of its
+  centroid along `direction`, past the rounded distal corners); NaN when too few are found."""
+  to_px = 1.0 / mm_per_px
+  d = np.asarray(direction, np.float64)
+  normal = np.array([-d[1], d[0]])
+  s = np.arange(span_mm[0], span_mm[1] + 1e-9, FINE_STEP_MM)
+  base = np.asarray(centroid_xy, np.float64)[None, :] + s[:, None] * to_px * d[None, :]
+  offsets = np.arange(-FINE_HALF_MM * to_px, FINE_HALF_MM * to_px + 1e-6, SAMPLE_PX)
+  normals = np.broadcast_to(normal, base.shape)
+  centre, _, ok = tube_edges(-profiles(gray, base, normals, offsets), offsets, TUBE_MM * to_px)
+  return line_orientation((base + centre[:, None] * normal)[ok])
+
+
 def line_orientation(points: np.ndarray) -> float:
   """Orientation atan2(−dy, dx), rad, of a robust line fit to (N, 2) px points ordered distal to
   proximal (the direction of travel); NaN with fewer than MIN_POINTS."""
@@ -303,14 +324,43 @@ def read(frame: np.ndarray, centroid_xy, axis_deg: float, valid: bool, tissue_an
   c = np.asarray(centroid_xy, np.float64)
   d = proximal_direction(gray, c, float(axis_deg), mm_per_px, electrode_length_mm)
   points, arcs = refine(gray, *trace(gray, c, d, mm_per_px, electrode_length_mm), mm_per_px)
-  angles = [line_orientation(points[(arcs >= lo) & (arcs <= hi)]) for lo, hi in windows_mm]
-  chain = [math.atan2(-d[1], d[0])] + angles
+  angles = []
+  for lo, hi in windows_mm:
+    inside = (arcs >= lo) & (arcs <= hi)
+    # A window counts when the tube was found along at least MIN_COVERAGE of it (rings excepted, a
+    # few millimetres): a handful of points off a wrong trace would otherwise give any angle.
+    enough = inside.sum() * FINE_STEP_MM >= MIN_COVERAGE * (hi - lo)
+    angles.append(line_orientation(points[inside]) if enough else math.nan)
+  # The electrode's axis: the mean of its moments' axis (tip_angle) and the line through its edges,
+  # whose errors are independent (each ~0.05-0.1 deg median on simulated frames, the mean ~0.05).
+  moments_axis = math.atan2(-d[1], d[0])
+  edges_axis = electrode_axis(gray, c, d, mm_per_px)
+  if not math.isnan(edges_axis):
+    moments_axis += 0.5 * _wrap(edges_axis - moments_axis)
+  chain = [moments_axis] + angles
   for i in range(k):
     if not (math.isnan(chain[i]) or math.isnan(chain[i + 1])):
       values[i], ok[i] = _wrap(chain[i] - chain[i + 1]), True
   if not math.isnan(chain[-1]):
     values[k], ok[k] = _fold(chain[-1] - math.radians(tissue_angle_deg)), True
   return values, ok
+
+
+def true_reading(joints_px: np.ndarray) -> np.ndarray:
+  """The descriptor's bending entries from the simulator's joint chain (truth.npz `joints_px`, (6, 2)
+  px: sheath exit, section base, J1, J2, J3, tip end) for the default windows (one per long link):
+  (2,) rad, the electrode's bending against link J3–J2 and that link's against J2–J1. With
+  `true_attitude` it is what a perfect reading gives; probes and tests measure `read` against it."""
+  j = np.asarray(joints_px, np.float64)
+  heading = [math.atan2(-(j[b] - j[a])[1], (j[b] - j[a])[0]) for a, b in ((5, 4), (4, 3), (3, 2))]
+  return np.array([_wrap(heading[0] - heading[1]), _wrap(heading[1] - heading[2])])
+
+
+def true_attitude(joints_px: np.ndarray, tissue_angle_deg: float) -> float:
+  """The link J2–J1's attitude relative to the tissue, rad in (−π/2, π/2], from the joint chain."""
+  j = np.asarray(joints_px, np.float64)
+  v = j[2] - j[3]
+  return _fold(math.atan2(-v[1], v[0]) - math.radians(tissue_angle_deg))
 
 
 def carry_forward(values: np.ndarray, ok: np.ndarray, last: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
