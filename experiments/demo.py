@@ -9,20 +9,23 @@ weights to download), trains a scaled-down lstm_mfn and evaluates the best check
 
 The sizes, inputs and schedule are `cforce.configs.small('lstm_mfn')`. What differs from Table III,
 and why (measured on 48 simulated sequences, 4-fold CV; see README):
-  * the shape moments join the tip angle in the shape stream (model.use_geometry): random-init
-    backbone features carry no usable geometry (a ridge model on them is no better than the median);
-  * angle and moments enter with their causal history (model.geometry_history: differences to the
-    previous frames, the running extremes and the first frame) and reach the output through a linear
-    path too (model.geometry_skip): the force shows as the deflection relative to the unloaded shape
-    earlier in the sequence, and from a few dozen sequences the LSTMs memorise the sequences instead
-    of learning that difference (CV test MAE 0.0290 N without, 0.0144 with history, 0.0122 with both;
-    median 0.0344, ridge 0.0121);
+  * the shape moments and the links reading (`cforce.preprocess.links`: the joints' bending read off
+    the tube's sub-pixel edges, and the tissue angle) join the tip angle in the shape stream
+    (model.use_geometry, model.use_links): random-init backbone features carry no usable geometry
+    (a ridge model on them is no better than the median), and the moments alone do not resolve the
+    hundredths of a degree of joint bending that the force shows in;
+  * these enter with their causal history (model.geometry_history: differences to the previous
+    frames, the running extremes and the first frame) and reach the output through a linear path
+    too (model.geometry_skip), which starts at the ridge fit of the training split
+    (model.geometry_skip_init='ridge'): the force shows as the deflection relative to the unloaded
+    shape earlier in the sequence, and from a few dozen sequences the LSTMs memorise the sequences
+    instead of learning that difference;
   * every layer scaled down, weight decay and dropout: the paper's sizes learn a few dozen sequences
     by heart;
   * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, instead of
     40 epochs (120 steps) at a constant rate: that many steps is what it takes to fit.
-On simulator seeds it was not tuned on (tools/check_learning.py, 32 sequences, 4-fold CV) it reaches
-0.38× and 0.44× the median baseline's test MAE and 0.88× and 1.00× the ridge baseline's (seeds 21, 22).
+On six simulator seeds (51, 52, 71, 72, 81, 82; README, "What the demo learns") it reaches 1.13–1.89×
+the true-configuration oracle (mean 1.47×), 0.49–1.25× the ridge baseline and 0.23–0.68× the median.
 """
 
 from cforce import configs
