@@ -36,7 +36,7 @@ names its own.
 
 Accuracy (tests/test_links.py, and per simulated seed against the simulator's joint chain): on
 simulated frames the windows' orientations are within about 0.02° (median) of the true links'. Cost:
-~15 ms per 640 x 480 frame on a 2-core CPU.
+~40 ms per 640 x 480 frame on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ WINDOWS_MM = ((5.5, 11.5), (17.5, 22.5))
 TUBE_MM = 2.0
 ELECTRODE_LENGTH_MM = 4.0
 PROBE_MM = (0.5, 1.5)          # beyond the electrode's ends: where the darker side is looked for
-COARSE_STEP_MM = 0.5
+COARSE_STEP_MM = 1.0
 COARSE_HALF_MM = 2.6
 FINE_STEP_MM = 0.05
 FINE_HALF_MM = 2.0
@@ -138,7 +138,8 @@ def tube_edges(g: np.ndarray, offsets: np.ndarray, width_px: float) -> tuple[np.
   # The run: below three quarters of the way from the darkest level to the upper quartile (mostly
   # scene: a profile spans more than twice the tube). Not half-way: the tube's specular stripe along
   # its middle rises to about half-way over a darker scene and would cut the run in two.
-  rough = lo + 0.75 * (np.percentile(g, 75, axis=1) - lo)
+  upper = np.partition(g, (3 * (m - 1)) // 4, axis=1)[:, (3 * (m - 1)) // 4]  # the upper quartile
+  rough = lo + 0.75 * (upper - lo)
   l0, r0 = last_left(g >= rough[:, None]), first_right(g >= rough[:, None])
   near, far = max(1, int(round(0.15 * w))), max(2, int(round(0.6 * w)))
   csum = np.concatenate([np.zeros((n, 1)), np.cumsum(g, axis=1, dtype=np.float64)], axis=1)
