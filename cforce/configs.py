@@ -30,6 +30,10 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   train.evaluate (run the test-split evaluation when training ends),
   train.devices            data-parallel over this many devices (0 = every device JAX sees; the batch
                            is split along its sequences, cforce.parallel)
+  interval.level           nominal coverage of the per-frame interval written beside every estimate
+  interval.method          'scaled' (width follows the estimate), 'constant' or 'off': split-conformal
+                           calibration on the validation sequences (cforce.calibration); the point
+                           estimate is the same under every choice
   sweep.alpha, sweep.beta  the grid of `python -m cforce.sweep`
 """
 
@@ -101,6 +105,10 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.train.keep_checkpoints = 3
   c.train.evaluate = True
   c.train.devices = 0
+
+  c.interval = ml_collections.ConfigDict()
+  c.interval.level = 0.9            # nominal coverage of the interval in predictions.csv and the stream
+  c.interval.method = 'scaled'      # 'scaled' | 'constant' | 'off' (cforce.calibration)
 
   c.sweep = ml_collections.ConfigDict()
   c.sweep.alpha = (0.0, 1.0, 10.0, 100.0)

@@ -13,6 +13,7 @@ import sys
 from typing import Sequence
 
 from cforce import baselines as baselines_lib
+from cforce import calibration
 from cforce import evaluation
 from cforce import experiment
 from cforce.errors import ConfigError, cli_main, print_help_if_asked
@@ -62,6 +63,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f'  {axis.upper()}: MAE {a["mae"]:.4f} N  MSE {a["mse"]:.6f} N²  RMSE {a["rmse"]:.4f} N  '
           f'MAE {a["mae_pct_range"]:.2f} % of range')
   print(baselines_lib.summary(m))
+  if calibration.summary(m):
+    print(calibration.summary(m))
   print(f'metrics: {m["files"]["metrics"]}')
   print(f'figures: {", ".join(m["files"]["figures"])}')
   return 0

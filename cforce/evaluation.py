@@ -37,6 +37,7 @@ import jax
 import numpy as np
 
 from cforce import baselines as baselines_lib
+from cforce import calibration as calibration_lib
 from cforce import checkpoint as ckpt_lib
 from cforce import experiment
 from cforce import metrics as metrics_lib
@@ -50,6 +51,9 @@ OPTIONAL = ('ridge_links',)  # only where the prepared data hold the links readi
 REFERENCES = ('oracle', 'noise_floor')  # only where the recordings have the simulator's ground truth
 CSV_HEADER = ('sequence', 'frame', 't', 'fx', 'fz', 'fx_pred', 'fz_pred',
               *(f'f{a}_{b}' for b in BASELINES for a in 'xz'))
+INTERVAL_COLUMNS = ('fx_lo', 'fx_hi', 'fz_lo', 'fz_hi')
+# The calibration figure's nominal levels; the reported ones (calibration.LEVELS) are among them.
+FIGURE_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 _TEMPORAL = {'lstm': 'LSTMs', 'gru': 'GRUs', 'transformer': 'Transformer'}
 _FUSION = {'none': '-', 'concat': 'Concatenation', 'mfn': 'Memory Fusion'}
 _MODALITY = {('shape',): 'Shape', ('flow',): 'Optical Flow', ('shape', 'flow'): 'Shape+Optical Flow'}
@@ -84,6 +88,31 @@ def baseline_predictions(data: experiment.Data, indices: Sequence[int]) -> list[
       p['oracle'] = oracle.predict(data.examples[i], truth[i])
       p['noise_floor'] = np.asarray(truth[i]['force_true'], np.float64)
   return preds
+
+
+def calibrate(data: experiment.Data, config, predict_fn, variables, step: int,
+              checkpoint: str | int) -> dict:
+  """The run's calibration (`cforce.calibration`, saved as RUN/calibration.json): the interval
+  model from the validation sequences' predictions (None when `interval.method` is 'off'), the
+  out-of-distribution model from the training and validation frames, and the training frames' size."""
+  val = list(data.split.val)
+  intervals, note = None, ''
+  if config.interval.method == 'off':
+    note = 'interval.method is off: no intervals'
+  elif not val:
+    note = 'no validation sequences to calibrate an interval on (data.val_fraction): no intervals'
+  ood = calibration_lib.fit_ood([calibration_lib.ood_features(data.examples[i]) for i in data.split.train],
+                                [calibration_lib.ood_features(data.examples[i]) for i in val])
+  if not note:
+    preds = experiment.predict_sequences(predict_fn, variables, data, val, config)
+    levels = sorted({*FIGURE_LEVELS, *calibration_lib.LEVELS, float(config.interval.level)})
+    intervals = calibration_lib.fit_intervals(
+        preds, [data.examples[i]['force'] for i in val],
+        [calibration_lib.ood_score(ood, calibration_lib.ood_features(data.examples[i])) for i in val],
+        method=config.interval.method, levels=levels)
+  return {'intervals': intervals, 'level': float(config.interval.level), 'checkpoint_step': int(step),
+          'checkpoint': str(checkpoint), 'calibration_sequences': [data.examples[i]['name'] for i in val],
+          'ood': ood, 'frame_sizes': data.info.get('frame_sizes'), 'note': note}
 
 
 def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',
@@ -122,6 +151,19 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(target))
     result['baselines'][b] = {k: m[k] for k in ('mae', 'mse', 'rmse', 'mae_pct_range', 'x', 'z')}
   result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in columns}
+  cal = calibrate(data, config, predict_fn, variables, step, checkpoint)
+  intervals = cal['intervals']
+  level = cal['level']
+  ood = [calibration_lib.ood_score(cal['ood'], calibration_lib.ood_features(data.examples[i])) for i in indices]
+  bands = [calibration_lib.interval(intervals, p, d, level) for p, d in zip(preds, ood)] if intervals else None
+  result['ood'] = {'threshold': cal['ood']['threshold'],
+                   'flagged_fraction': float(np.mean(np.concatenate(ood) > cal['ood']['threshold']))}
+  if intervals:
+    result['interval'] = {
+        'method': intervals['method'], 'level': level, 'calibration_sequences': cal['calibration_sequences'],
+        'in_sample': split == 'val',  # calibrated on the very frames it is measured on
+        'coverage': calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(target),
+                                             np.concatenate(ood), sorted({*calibration_lib.LEVELS, level}))}
 
   final = workdir / 'eval'
   tmp = pathlib.Path(tempfile.mkdtemp(prefix='.eval-', dir=workdir))
@@ -129,22 +171,35 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   try:
     with open(tmp / 'predictions.csv', 'w', newline='') as f:
       w = csv.writer(f)
-      w.writerow(CSV_HEADER + tuple(f'f{a}_{b}' for b in columns[len(BASELINES):] for a in 'xz'))
-      for i, p, bp in zip(indices, preds, base_preds):
+      w.writerow(CSV_HEADER + tuple(f'f{a}_{b}' for b in columns[len(BASELINES):] for a in 'xz') +
+                 (INTERVAL_COLUMNS if bands else ()) + ('ood',))
+      for k, (i, p, bp) in enumerate(zip(indices, preds, base_preds)):
         e = data.examples[i]
         for t in range(len(p)):
           values = [e['force'][t, 0], e['force'][t, 1], p[t, 0], p[t, 1],
                     *(bp[b][t, a] for b in columns for a in (0, 1))]
+          if bands:
+            lo, hi = bands[k]
+            values += [lo[t, 0], hi[t, 0], lo[t, 1], hi[t, 1]]
           w.writerow([e['name'], t, f'{float(e["frame_times"][t]):.6f}',
-                      *(f'{float(v):.9g}' for v in values)])
+                      *(f'{float(v):.9g}' for v in values), f'{float(ood[k][t]):.4f}'])
     lengths = [len(p) for p in preds]
     figures = []
     for tag, k in (('longest', int(np.argmax(lengths))), ('shortest', int(np.argmin(lengths)))):
       e = data.examples[indices[k]]
       plots.force_over_time(tmp / f'force_{tag}.png', np.asarray(e['frame_times']), e['force'], preds[k],
                             f'{config.model.name}: {tag} {split} sequence {e["name"]} ({lengths[k]} frames)',
-                            baselines={b: base_preds[k][b] for b in BASELINES + REFERENCES[:1] if b in base_preds[k]})
+                            baselines={b: base_preds[k][b] for b in BASELINES + REFERENCES[:1] if b in base_preds[k]},
+                            band=(bands[k], level) if bands else None)
       figures.append(final / f'force_{tag}.png')
+    if intervals:
+      grid = calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(target),
+                                      np.concatenate(ood), FIGURE_LEVELS)
+      plots.calibration(tmp / 'calibration.png', FIGURE_LEVELS,
+                        {a: [grid[a][str(float(lv))]['coverage'] for lv in FIGURE_LEVELS] for a in 'xz'},
+                        f'{config.model.name}: {intervals["method"]} intervals on {split} '
+                        f'({len(cal["calibration_sequences"])} calibration sequences)')
+      figures.append(final / 'calibration.png')
     plots.error_histogram(tmp / 'error_histogram.png', np.concatenate(preds) - np.concatenate(target))
     figures.append(final / 'error_histogram.png')
     result['files'] = {'metrics': str(final / 'metrics.json'),
@@ -154,6 +209,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     if final.exists():
       shutil.rmtree(final)
     os.replace(tmp, final)
+    calibration_lib.save(workdir, cal)
   finally:
     shutil.rmtree(tmp, ignore_errors=True)
   return result

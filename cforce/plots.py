@@ -35,15 +35,21 @@ def _save(fig, path: str | os.PathLike) -> pathlib.Path:
 
 def force_over_time(path: str | os.PathLike, t: np.ndarray, measured: np.ndarray,
                     predicted: np.ndarray, title: str,
-                    baselines: Mapping[str, np.ndarray] | None = None) -> pathlib.Path:
+                    baselines: Mapping[str, np.ndarray] | None = None,
+                    band: tuple[tuple[np.ndarray, np.ndarray], float] | None = None) -> pathlib.Path:
   """Figs 6–7: predicted vs measured force of one sequence, one subplot per axis.
 
   Args:
     t: (T,) frame times, s. measured, predicted: (T, 2) force, N.
     baselines: {name: (T, 2) force, N} drawn as thin dotted lines beside the network's prediction.
+    band: ((lo, hi) each (T, 2) N, nominal level) of the prediction's interval, drawn shaded.
   """
   fig, axes = _subplots(2, 1, figsize=(8, 5), sharex=True)
   for i, ax in enumerate(axes):
+    if band is not None:
+      (lo, hi), level = band
+      ax.fill_between(t, lo[:, i], hi[:, i], color='tab:red', alpha=0.18, lw=0,
+                      label=f'{100 * level:.0f} % interval')
     ax.plot(t, measured[:, i], color='k', lw=1.2, label='measured')
     for (name, b), color in zip((baselines or {}).items(), ('tab:gray', 'tab:blue', 'tab:green')):
       ax.plot(t, b[:, i], color=color, lw=0.9, ls=':', label=f'{name} baseline')
@@ -53,6 +59,25 @@ def force_over_time(path: str | os.PathLike, t: np.ndarray, measured: np.ndarray
   axes[0].legend(loc='best', fontsize=8)
   axes[0].set_title(title)
   axes[-1].set_xlabel('time (s)')
+  fig.tight_layout()
+  return _save(fig, path)
+
+
+def calibration(path: str | os.PathLike, levels: Sequence[float], coverage: Mapping[str, Sequence[float]],
+                title: str) -> pathlib.Path:
+  """Nominal against empirical coverage of the intervals, one line per axis ({'x': [...], 'z': [...]}
+  at `levels`), with the diagonal a calibrated interval lies on."""
+  fig, ax = _subplots(figsize=(4.5, 4.2))
+  ax.plot([0, 1], [0, 1], color='k', lw=0.8, ls=':', label='calibrated')
+  for (axis, cov), color in zip(coverage.items(), ('tab:blue', 'tab:red')):
+    ax.plot(levels, cov, marker='o', ms=3, color=color, label=f'F{axis}')
+  ax.set_xlim(0, 1)
+  ax.set_ylim(0, 1)
+  ax.set_xlabel('nominal coverage')
+  ax.set_ylabel('empirical coverage')
+  ax.set_title(title, fontsize=8)
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8, loc='upper left')
   fig.tight_layout()
   return _save(fig, path)
 

@@ -58,7 +58,8 @@ def fold_metrics(run_dir: str | os.PathLike, folds: Sequence[int]) -> list[dict]
 
 def pooled_predictions(run_dir: str | os.PathLike, folds: Sequence[int]) -> dict[str, np.ndarray]:
   """Every tested frame of the folds' predictions.csv: 'sequence' (N,) str, 'frame' (N,) int,
-  't' (N,) s, 'target', 'pred' and one per baseline, each (N, 2) N."""
+  't' (N,) s, 'target', 'pred', one per baseline and, where every fold has an interval, 'lo' and
+  'hi', each (N, 2) N."""
   cols: dict[str, list] = {'sequence': [], 'frame': [], 't': [], 'target': [], 'pred': [],
                            **{b: [] for b in BASELINES}}
   for k in folds:
@@ -74,7 +75,13 @@ def pooled_predictions(run_dir: str | os.PathLike, folds: Sequence[int]) -> dict
         cols['pred'].append((float(r['fx_pred']), float(r['fz_pred'])))
         for b in BASELINES:
           cols[b].append((float(r[f'fx_{b}']), float(r[f'fz_{b}'])))
-  return {k: np.array(v) for k, v in cols.items()}
+        if 'fx_lo' in r:
+          for k in ('lo', 'hi'):
+            cols.setdefault(k, []).append((float(r[f'fx_{k}']), float(r[f'fz_{k}'])))
+  out = {k: np.array(v) for k, v in cols.items()}
+  if 'lo' in out and len(out['lo']) != len(out['pred']):  # some folds without an interval: none
+    del out['lo'], out['hi']
+  return out
 
 
 def sequence_mae(pooled: Mapping[str, np.ndarray], column: str = 'pred') -> dict[str, float]:
@@ -124,6 +131,29 @@ def table_iv(rows: Sequence[tuple[str, tuple[str, str, str], Sequence[Mapping]]]
     what = 'training split' if b != 'noise_floor' else 'true force'
     lines.append(f'| {b} {kind} | - | - | {what} | ' + ' | '.join(metric_columns(per_fold)) +
                  ' | ' + ' | '.join('1.00' if b == o else '-' for o in columns) + ' |')
+  return '\n'.join(lines) + '\n'
+
+
+def calibration_table(rows: Sequence[tuple[str, Sequence[Mapping]]]) -> str:
+  """The intervals of each network as markdown: `rows` of (name, per-fold test metrics with
+  'interval'). Per axis, the empirical coverage of the nominal 50/80/90/95 % intervals (mean over
+  folds), and at 90 % the mean width, width / MAE and width / the narrowest constant band that covers
+  as many frames (< 1: the interval adapts); the fraction of frames flagged out of distribution."""
+  lines = ['| Network | axis | cover 50 % | cover 80 % | cover 90 % | cover 95 % | width 90 % (N) | width / MAE | '
+           'width / constant band | flagged |', '|' + '---|' * 10]
+  for name, per_fold in rows:
+    folds = [m for m in per_fold if m.get('interval')]
+    if not folds:
+      continue
+    for a in AXES:
+      cov = lambda lv: np.mean([m['interval']['coverage'][a][str(lv)]['coverage'] for m in folds])
+      at90 = [m['interval']['coverage'][a]['0.9'] for m in folds]
+      lines.append(
+          f'| {name} | {a.upper()} | ' + ' | '.join(f'{100 * cov(lv):.1f} %' for lv in (0.5, 0.8, 0.9, 0.95)) +
+          f' | {np.mean([c["mean_width"] for c in at90]):.4f} | '
+          f'{np.mean([c["width_over_mae"] for c in at90]):.1f} | '
+          f'{np.mean([c["mean_width"] / c["constant_width"] for c in at90 if c["constant_width"] > 0]):.2f} | '
+          f'{100 * np.mean([m["ood"]["flagged_fraction"] for m in folds]):.1f} % |')
   return '\n'.join(lines) + '\n'
 
 
@@ -220,6 +250,8 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
   base_mae = {b: float(np.mean([m['baselines'][b]['mae'] for m in results[nets[0]]['folds']]))
               for b in BASELINES + REFERENCES if all(b in m['baselines'] for m in results[nets[0]]['folds'])}
 
+  intervals = [m['interval'] for n in nets for m in results[n]['folds'] if m.get('interval')]
+  level = intervals[0]['level'] if intervals else 0.9
   abs_errors = {n: np.abs(pooled[n]['pred'] - pooled[n]['target']).ravel() for n in nets}
   for b in BASELINES:
     abs_errors[f'{b} baseline'] = np.abs(first[b] - first['target']).ravel()
@@ -232,7 +264,8 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
     order = np.argsort(p['frame'][sel])
     plots.force_over_time(figs / f'force_{tag}.png', p['t'][sel][order], p['target'][sel][order],
                           p['pred'][sel][order], f'{best}: {tag} sequence {seq} ({lengths[seq]} frames)',
-                          baselines={b: p[b][sel][order] for b in BASELINES})
+                          baselines={b: p[b][sel][order] for b in BASELINES},
+                          band=((p['lo'][sel][order], p['hi'][sel][order]), level) if 'lo' in p else None)
     shown[tag] = (seq, lengths[seq])
 
   seq_mae = {n: sequence_mae(pooled[n]) for n in nets}
@@ -291,6 +324,7 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
       table_v(abs_errors),
       '![Fig 8: |error| box plots](figures/boxplot.png)',
       '',
+      *(_calibration_section(nets, results, level, args) if intervals else []),
       f'## Force over time — {best}, longest and shortest sequences (Figs 6–7)',
       '',
       f'![longest sequence {shown["longest"][0]}](figures/force_longest.png)',
@@ -429,6 +463,22 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
              'cv': {n: results[n]['cv'] for n in nets}}
   atomic_write_text(out / 'results.json', to_json(summary, indent=2) + '\n')
   return page
+
+
+def _calibration_section(nets, results, level: float, args) -> list[str]:
+  method = next(m['interval']['method'] for n in nets for m in results[n]['folds'] if m.get('interval'))
+  return [
+      '## Calibrated intervals — every estimate with its interval',
+      '',
+      f'Each fold calibrates a *{method}* split-conformal interval on its validation sequences '
+      '(`cforce.calibration`: whole sequences, never frames of the training ones) and is measured on its '
+      f'test sequences. The band in the force figures below is the nominal {100 * level:.0f} % interval. '
+      '"width / constant band" divides the mean width by the narrowest constant-width band that covers '
+      'as many test frames: under 1, the interval is narrower where the estimate is surer. "flagged": '
+      'test frames whose out-of-distribution score is above the threshold set on the validation frames.',
+      '',
+      calibration_table([(n, results[n]['folds']) for n in nets]),
+  ]
 
 
 def _pretrain_commands(args) -> list[str]:

@@ -3,9 +3,19 @@
 
 The command around the library `cforce.streaming` (load_run, init, step, stream_frames): frame
 sources (a recording folder, a video file, a camera), the annotated video, the live plot and the CSV.
-It writes `frame,t,fx,fz,latency_s` (t: the recording's frame time, or seconds since the first frame
-for a video or camera) and prints a summary of the per-frame latency. A camera that does not open, a
-frame of another size than the first, a run without a checkpoint: one line, exit 2.
+It writes `frame,t,fx,fz,fx_lo,fx_hi,fz_lo,fz_hi,ood,flag,latency_s` (t: the recording's frame time,
+or seconds since the first frame for a video or camera; the interval at the run's nominal
+interval.level and the out-of-distribution score, both from RUN/calibration.json; flag
+'tip_not_found' or 'unlike_training' where the estimate is doubtful) and prints a summary of the
+per-frame latency and of the flags.
+
+ViBe needs the empty scene: a recording brings its background.png; for a video or camera give
+`--background plate.png`, or `--background_frames N` to take the median of the first N frames (the
+scene before the catheter enters) as the plate, which are then not estimated. Without either, ViBe
+starts from the first frame, which already holds the catheter, and the stream says so.
+
+A camera that does not open, a frame of another size than the first or than the training frames, a
+run without a checkpoint: one line, exit 2.
 """
 
 from __future__ import annotations
@@ -60,6 +70,29 @@ def _capture_frames(source, what: str) -> Iterator[tuple[float, np.ndarray]]:
     cap.release()
 
 
+def _plate(args, frames):
+  """(background or None, the frames left) of a video or camera: the plate from --background, or the
+  median of the first --background_frames frames."""
+  if args.background and args.background_frames:
+    raise ConfigError('--background, --background_frames: give one of them')
+  if args.background:
+    import cv2  # pylint: disable=g-import-not-at-top
+    bgr = cv2.imread(args.background, cv2.IMREAD_COLOR)
+    if bgr is None:
+      raise ConfigError(f'{args.background}: cannot read the background image')
+    return np.ascontiguousarray(bgr[..., ::-1]), frames
+  n = int(args.background_frames)
+  if n < 0:
+    raise ConfigError(f'--background_frames: must be >= 0, got {n}')
+  if not n:
+    return None, frames
+  frames = iter(frames)
+  first = [f for _, (_, f) in zip(range(n), frames)]
+  if len(first) < n:
+    raise ConfigError(f'--background_frames {n}: the source has only {len(first)} frames')
+  return np.median(np.stack(first), axis=0).round().astype(np.uint8), frames
+
+
 def _meta_from_args(args) -> dict[str, Any]:
   if args.meta:
     try:
@@ -83,15 +116,21 @@ def _annotator(path: str, fps: float):
   import cv2  # pylint: disable=g-import-not-at-top
   holder = {}
 
-  def write(frame, force):
+  def write(frame, force, assessment=None):
     if 'w' not in holder:
       h, w = frame.shape[:2]
       holder['w'] = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*'mp4v'), fps, (w, h))
       if not holder['w'].isOpened():
         raise ConfigError(f'{path}: cannot write a video there')
     bgr = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
-    cv2.putText(bgr, f'Fx {force[0]:+.3f} N  Fz {force[1]:+.3f} N', (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
-                (0, 255, 255), 2)
+    a = assessment
+    for row, k in enumerate('xz'):
+      text = f'F{k} {force[row]:+.3f} N'
+      if a is not None and a.lo is not None:
+        text += f'  [{a.lo[row]:+.3f}, {a.hi[row]:+.3f}]'
+      cv2.putText(bgr, text, (10, 30 + 30 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 255, 255), 2)
+    if a is not None and a.flag:
+      cv2.putText(bgr, a.flag.replace('_', ' '), (10, 90), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 255), 2)
     holder['w'].write(bgr)
 
   write.close = lambda: holder['w'].release() if 'w' in holder else None
@@ -141,7 +180,11 @@ def _flags() -> flags.FlagValues:
   flags.DEFINE_string('meta', None, 'meta.json with tissue_angle_deg and mm_per_px (video/camera)', flag_values=fv)
   flags.DEFINE_float('tissue_angle', None, 'tissue_angle_deg (video/camera)', flag_values=fv)
   flags.DEFINE_float('mm_per_px', None, 'mm_per_px (video/camera)', flag_values=fv)
-  flags.DEFINE_string('out', None, 'CSV of frame,t,fx,fz,latency_s (default: stdout)', flag_values=fv)
+  flags.DEFINE_string('background', None, 'the empty scene as an image file (video/camera)', flag_values=fv)
+  flags.DEFINE_integer('background_frames', 0, 'take the median of the first N frames, the scene before the '
+                       'catheter enters, as the empty scene (video/camera); they are not estimated', flag_values=fv)
+  flags.DEFINE_string('out', None, 'CSV of frame,t,fx,fz,fx_lo,fx_hi,fz_lo,fz_hi,ood,flag,latency_s '
+                      '(default: stdout)', flag_values=fv)
   flags.DEFINE_string('video_out', None, 'annotated output video (.mp4)', flag_values=fv)
   flags.DEFINE_boolean('plot', False, 'a live plot window of Fx, Fz (needs a display)', flag_values=fv)
   return fv
@@ -164,12 +207,22 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = args.checkpoint
   experiment.enable_compilation_cache()
   run = load_run(args.workdir, checkpoint)
+  for note in run.notes:
+    print(f'cforce: {note}', file=sys.stderr)
   if args.recording:
+    if args.background or args.background_frames:
+      raise ConfigError('--background, --background_frames: for --video/--camera; a recording brings its own '
+                        'background.png')
     name, meta, background, frames = _recording_frames(pathlib.Path(args.recording))
   else:
-    name, meta, background = 'live', _meta_from_args(args), None
+    name, meta = 'live', _meta_from_args(args)
     frames = _capture_frames(args.video if args.video else args.camera,
                              args.video if args.video else f'camera {args.camera}')
+    background, frames = _plate(args, frames)
+  if background is None:
+    print('cforce: no empty-scene plate: ViBe starts from the first frame, which already shows the catheter, '
+          'so the shape is doubtful until its model adapts (give --background or --background_frames)',
+          file=sys.stderr)
   annotate = _annotator(args.video_out, 10.0) if args.video_out else None
   plot = None
   if args.plot:
@@ -188,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
       f = os.fdopen(fd, 'w', newline='')
     try:
       writer = csv.writer(f)
-      writer.writerow(['frame', 't', 'fx', 'fz', 'latency_s'])
+      writer.writerow(streaming.CSV_HEADER)
       summary = stream_frames(run, frames, meta, background=background, name=name, writer=writer,
                               video_out=annotate, plot=plot)
     finally:
@@ -208,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{run.checkpoint_step}): latency median {summary['latency_median_s'] * 1e3:.1f} ms, p95 "
         f"{summary['latency_p95_s'] * 1e3:.1f} ms ({1 / summary['latency_median_s']:.1f} frames/s); first "
         f"frame {summary['first_frame_s']:.1f} s with compilation", file=sys.stderr)
+  flagged = {k: v for k, v in summary['flags'].items() if v}
+  if flagged:
+    print('cforce: flagged ' + ', '.join(f'{v} of {summary["frames"]} frames {k.replace("_", " ")}'
+                                         for k, v in flagged.items()), file=sys.stderr)
   return 0
 
 

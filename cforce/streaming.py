@@ -37,6 +37,7 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
+from cforce import calibration as calibration_lib
 from cforce import checkpoint as ckpt_lib
 from cforce import experiment
 from cforce.data import dataset
@@ -63,6 +64,8 @@ class Run:
   checkpoint_step: int
   backbones: dict[str, Any]     # frozen backbones: modality -> (jitted apply, variables)
   network_step: Any             # jitted (variables, carry, batch) -> (force (1, 1, 2), carry)
+  calibration: dict[str, Any] | None = None  # RUN/calibration.json when it is this checkpoint's
+  notes: tuple[str, ...] = ()   # what the stream runs without, one line each (no calibration, ...)
 
 
 def preprocess_params(workdir: pathlib.Path, config) -> dict[str, Any]:
@@ -135,14 +138,27 @@ def load_run(workdir: str | os.PathLike, checkpoint: str | int = 'best') -> Run:
                              train=False, mutable=['carry'])
     return force, new['carry']
 
+  cal, notes = calibration_lib.load(workdir), []
+  if cal is None:
+    notes.append(f'{workdir}: no {calibration_lib.FILE}: no intervals and no out-of-distribution flags '
+                 f'(python -m cforce.evaluate --workdir {workdir} writes it)')
+  elif int(cal['checkpoint_step']) != int(step):
+    notes.append(f"{workdir / calibration_lib.FILE}: calibrated for step {cal['checkpoint_step']}, the stream "
+                 f"runs step {step}: no intervals and no flags (evaluate that checkpoint first)")
+    cal = None
+  elif cal['intervals'] is None:
+    notes.append(f"{workdir}: {cal.get('note') or 'no intervals'}")
   return Run(workdir=workdir, config=config, params=params, model=model, variables=variables, carry0=carry0,
-             checkpoint_step=int(step), backbones=backbones, network_step=jax.jit(network))
+             checkpoint_step=int(step), backbones=backbones, network_step=jax.jit(network), calibration=cal,
+             notes=tuple(notes))
 
 
 def stream_stages(run: Run, extra: Sequence[str] = ()) -> tuple[str, ...]:
   """The stages of the run's frame pipeline that the network reads (a flow-only network skips ViBe,
   the shape image and the tip angle), and those that `extra` outputs need."""
   wanted = list(extra)
+  if run.calibration is not None:  # the out-of-distribution score reads the frame's geometry
+    wanted += ['shape', 'angle'] + ['links'] * ('links' in stages_lib.names_of(run.params))
   if 'shape' in run.config.model.modalities:
     wanted += ['shape', 'angle'] + ['links'] * bool(run.config.model.use_links)
   if 'flow' in run.config.model.modalities:
@@ -161,9 +177,17 @@ def init(run: Run, first_frame: np.ndarray, meta: Mapping[str, Any], *, backgrou
   frame = np.asarray(first_frame)
   if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
     raise RecordingError('frame 0', f'must be (H, W, 3) uint8 RGB, got {frame.shape} {frame.dtype}')
+  sizes = (run.calibration or {}).get('frame_sizes') or []
+  if sizes and list(frame.shape[:2]) not in [list(hw) for hw in sizes]:
+    trained = ', '.join(f'{w}x{h}' for h, w in sizes)
+    raise RecordingError('frame 0', f'is {frame.shape[1]}x{frame.shape[0]}, but {run.workdir} was trained on '
+                         f'{trained} frames: the shape and flow would not mean what they meant in training '
+                         '(record at that size, or train on this rig)')
   for k in ('tissue_angle_deg', 'mm_per_px'):
     if k not in meta:
       raise ConfigError(f'stream metadata: {k} is required')
+  if background is not None and np.asarray(background).shape != frame.shape:
+    raise RecordingError('the background plate', f'is {np.asarray(background).shape}, the frames are {frame.shape}')
   p = run.params
   names = stream_stages(run, extra)
   ctx = stages_lib.Context(params=p, first_frame=frame, meta=dict(meta), background=background, name=name)
@@ -229,23 +253,68 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
   return state, np.asarray(force, np.float32)[0, 0]
 
 
+FLAGS = ('tip_not_found', 'unlike_training')  # the CSV's flag column: why an estimate is doubtful
+CSV_HEADER = ('frame', 't', 'fx', 'fz', 'fx_lo', 'fx_hi', 'fz_lo', 'fz_hi', 'ood', 'flag', 'latency_s')
+
+
+@dataclasses.dataclass(frozen=True)
+class Assessment:
+  """How far to trust one frame's estimate: the interval at the run's nominal level (None without
+  a calibration), the out-of-distribution score and the flag ('' when nothing is wrong)."""
+  lo: np.ndarray | None
+  hi: np.ndarray | None
+  ood: float | None
+  flag: str
+
+
+def assess(run: Run, state: Mapping[str, Any], force: np.ndarray) -> Assessment:
+  """The interval and the out-of-distribution score of the frame `step` just estimated `force` for,
+  as `cforce.evaluate` computes them offline (`cforce.calibration`)."""
+  cal = run.calibration
+  if cal is None:
+    return Assessment(None, None, None, '')
+  out = state['outputs']
+  example = {'shape': np.asarray(out['shape'])[None], 'angle': np.asarray(out['angle'], np.float64).reshape(1)}
+  if 'links' in out:
+    example['links'] = np.asarray(out['links'])[None]
+  score = calibration_lib.ood_score(cal['ood'], calibration_lib.ood_features(example))
+  lo = hi = None
+  if cal['intervals'] is not None:
+    lo, hi = (x[0] for x in calibration_lib.interval(cal['intervals'], np.asarray(force)[None], score, cal['level']))
+  score = float(score[0])
+  flag = ('tip_not_found' if not bool(out.get('angle_valid', True)) else
+          'unlike_training' if score > cal['ood']['threshold'] else '')
+  return Assessment(lo, hi, score, flag)
+
+
+def csv_row(n: int, t: float, force: np.ndarray, a: Assessment, latency: float) -> list[str]:
+  """One row of the stream's CSV (`CSV_HEADER`); the interval and score are empty without a calibration."""
+  band = [''] * 4 if a.lo is None else [f'{v:.7f}' for v in (a.lo[0], a.hi[0], a.lo[1], a.hi[1])]
+  return [str(n), f'{float(t):.6f}', f'{force[0]:.7f}', f'{force[1]:.7f}', *band,
+          '' if a.ood is None else f'{a.ood:.4f}', a.flag, f'{latency:.6f}']
+
+
 def stream_frames(run: Run, frames, meta, *, background=None, name: str = '', writer=None,
                   video_out=None, plot=None) -> dict[str, Any]:
-  """Streams `frames` ((t, frame) pairs) through `run`; each row goes to the csv `writer`, each
-  annotated frame to `video_out(frame, force)` and each force to `plot(t, force)`. Returns a latency
-  summary."""
+  """Streams `frames` ((t, frame) pairs) through `run`; each row (`CSV_HEADER`) goes to the csv
+  `writer`, each annotated frame to `video_out(frame, force, assessment)` and each force to
+  `plot(t, force)`. Returns a latency summary and the count of each flag."""
   state, latencies, timings, n = None, [], {}, 0
+  flags = dict.fromkeys(FLAGS, 0)
   for t, frame in frames:
     start = time.perf_counter()
     if state is None:
       state = init(run, frame, meta, background=background, name=name)
     state, force = step(run, state, frame, timings)
+    a = assess(run, state, force)
     latency = time.perf_counter() - start
     latencies.append(latency)
+    if a.flag:
+      flags[a.flag] += 1
     if writer is not None:
-      writer.writerow([n, f'{float(t):.6f}', f'{force[0]:.7f}', f'{force[1]:.7f}', f'{latency:.6f}'])
+      writer.writerow(csv_row(n, t, force, a, latency))
     if video_out is not None:
-      video_out(frame, force)
+      video_out(frame, force, a)
     if plot is not None:
       plot(float(t), force)
     n += 1
@@ -253,4 +322,5 @@ def stream_frames(run: Run, frames, meta, *, background=None, name: str = '', wr
     raise RecordingError(name or 'the source', 'no frames to stream')
   lat = np.asarray(latencies[1:] or latencies)  # the first frame pays for compilation
   return {'frames': n, 'latency_median_s': float(np.median(lat)), 'latency_p95_s': float(np.percentile(lat, 95)),
-          'first_frame_s': float(latencies[0]), 'stage_s': {k: v / n for k, v in timings.items()}}
+          'first_frame_s': float(latencies[0]), 'stage_s': {k: v / n for k, v in timings.items()},
+          'flags': flags}

@@ -48,6 +48,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from cforce import baselines as baselines_lib
+from cforce import calibration
 from cforce import experiment
 from cforce import parallel
 from cforce import training
@@ -79,6 +80,8 @@ def _print_summary(res: dict) -> None:
     print(f'test  MAE {t["mae"]:.4f} N   MSE {t["mse"]:.6f} N²   RMSE {t["rmse"]:.4f} N   '
           f'(X MAE {t["x"]["mae"]:.4f}, Z MAE {t["z"]["mae"]:.4f}; MAE {t["mae_pct_range"]:.2f} % of range)')
     print(baselines_lib.summary(t))
+    if calibration.summary(t):
+      print(calibration.summary(t))
     print(f'metrics: {t["files"]["metrics"]}')
     print(f'figures: {", ".join(t["files"]["figures"])}')
 

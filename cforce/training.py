@@ -496,7 +496,8 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
 
   DIR/cv.json is rewritten after every fold, so a rerun reads the folds already finished (with an
   unchanged config) instead of training them again. Each row holds the fold's test MAE, MSE, RMSE,
-  per-axis MAE, the baselines' MAE and the fold's wall time (s, training and evaluation).
+  per-axis MAE, the baselines' MAE, the interval's coverage and widths at its nominal level (per
+  axis) and the fold's wall time (s, training and evaluation).
   """
   workdir = pathlib.Path(workdir)
   ks = list(range(config.data.num_folds)) if folds is None else [int(k) for k in folds]
@@ -523,16 +524,27 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
     rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
                  **{f'{a}_mae': t[a]['mae'] for a in ('x', 'z')},
                  **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']},
-                 'wall_s': time.time() - t0})
+                 **_interval_row(t), 'wall_s': time.time() - t0})
     atomic_write_text(workdir / 'cv.json', to_json(_fold_summary(rows), indent=2) + '\n')
   summary = _fold_summary(rows)
   atomic_write_text(workdir / 'cv.json', to_json(summary, indent=2) + '\n')
   return summary
 
 
+def _interval_row(t: dict) -> dict:
+  """A fold's interval at its nominal level: coverage, mean width and the narrowest constant band
+  of that coverage, per axis (nothing when the run has no interval)."""
+  iv = t.get('interval')
+  if not iv:
+    return {}
+  key = str(float(iv['level']))
+  return {f'{a}_{m}': iv['coverage'][a][key][m] for a in ('x', 'z')
+          for m in ('coverage', 'mean_width', 'constant_width')}
+
+
 def _fold_summary(rows: list[dict]) -> dict:
   summary = {'folds': rows}
-  for m in [k for k in rows[0] if k != 'fold']:
+  for m in [k for k in rows[0] if k != 'fold' and all(k in r for r in rows)]:
     v = np.array([r[m] for r in rows], np.float64)
     summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
   return summary

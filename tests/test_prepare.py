@@ -231,6 +231,24 @@ def test_every_folder_is_used_or_reported(raw, tmp_path, capsys):
   assert [e["name"] for e in dataset.read_all(out)] == ["seq_a"]
 
 
+def test_a_recording_without_the_tip_electrode_is_refused_or_skipped(raw, prepared, tmp_path, capsys):
+  """A recording whose frames never show the tip electrode (the empty scene throughout) would train on
+  an angle of 0°: one line naming it; --skip_bad leaves it out. A good dataset records its frame size."""
+  assert dataset.dataset_info(prepared)["frame_sizes"] == [[120, 160]]
+  mixed = tmp_path / "raw"
+  rec = _synthetic(5, 2)
+  rec["frames"] = np.broadcast_to(rec["background"], rec["frames"].shape).copy()
+  write_recording(mixed / "seq_empty", **rec)
+  with pytest.raises(RecordingError, match="seq_empty: the tip electrode is found in none of its 5 frames"):
+    prep.prepare(mixed, tmp_path / "ds", **OPTS)
+  assert not dataset.is_complete(tmp_path / "ds")
+  write_recording(mixed / "seq_a", **_synthetic(5, 0))
+  capsys.readouterr()
+  out = prep.prepare(mixed, tmp_path / "ds", skip_bad=True, **OPTS)
+  assert "skipping seq_empty: the tip electrode is found in none" in capsys.readouterr().err
+  assert [e["name"] for e in dataset.read_all(out)] == ["seq_a"]
+
+
 def test_unknown_parameter_is_a_config_error(raw, tmp_path, capsys):
   rc = cli_main(prep.main)(["--raw", str(raw), "--out", str(tmp_path / "ds"), "--tvl1", "warpz=3",
                             "--noprogress"])

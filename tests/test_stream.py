@@ -130,10 +130,10 @@ def recordings(simulated_small):
   return simulated_small
 
 
-def _train(root, runs, network, frozen=True, **model):
+def _train(root, runs, network, frozen=True, val_fraction=0.0, **model):
   c = tiny.get_config(network)
   c.data.raw_dir, c.data.dir = str(root / 'raw'), str(root / 'prepared')
-  c.data.pad_multiple, c.data.val_fraction = 48, 0.0
+  c.data.pad_multiple, c.data.val_fraction = 48, val_fraction
   c.train.epochs, c.train.batch_size = 1, 4
   c.model.backbone.frozen = frozen
   for k, v in model.items():
@@ -145,11 +145,13 @@ def _train(root, runs, network, frozen=True, **model):
 
 @pytest.fixture(scope='module')
 def runs(recordings, tmp_path_factory):
-  """A frozen-feature MFN with the geometry's history, and an end-to-end GRU concat network."""
+  """A frozen-feature MFN with the geometry's history and a validation sequence to calibrate its
+  interval on, and a GRU concat network (both streams, no geometry) without one. An end-to-end
+  network streams its images the same way; its stepwise equality is tested above."""
   out = tmp_path_factory.mktemp('stream-runs')
-  return {'lstm_mfn': _train(recordings, out, 'lstm_mfn', use_geometry=True, geometry_history=True,
-                             geometry_skip=True),
-          'gru_concat': _train(recordings, out, 'gru_concat', frozen=False)}
+  return {'lstm_mfn': _train(recordings, out, 'lstm_mfn', val_fraction=0.34, use_geometry=True,
+                             geometry_history=True, geometry_skip=True),
+          'gru_concat': _train(recordings, out, 'gru_concat')}
 
 
 def _streamed(run, rec, out):
@@ -174,6 +176,70 @@ def test_streaming_a_recording_equals_evaluate(recordings, runs, tmp_path, netwo
     np.testing.assert_allclose(got, want, atol=1e-4)
 
 
+def test_streamed_intervals_and_scores_equal_evaluate(recordings, runs, tmp_path, capsys):
+  run, metrics = runs['lstm_mfn']
+  assert metrics['interval']['calibration_sequences'] and 'ood' in metrics
+  name = metrics['sequences'][0]
+  out = tmp_path / 'f.csv'
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--checkpoint', 'latest',
+                      '--recording', str(recordings / 'raw' / name), '--out', str(out)]) == 0
+  assert 'no intervals' not in capsys.readouterr().err
+  got = list(csv.DictReader(open(out)))
+  want = [r for r in csv.DictReader(open(run / 'eval' / 'predictions.csv')) if r['sequence'] == name]
+  cols = list(evaluation.INTERVAL_COLUMNS) + ['ood']
+  np.testing.assert_allclose([[float(r[c]) for c in cols] for r in got],
+                             [[float(r[c]) for c in cols] for r in want], atol=2e-4)
+  lo, hi = (np.array([[float(r[f'f{a}_{k}']) for a in 'xz'] for r in got]) for k in ('lo', 'hi'))
+  f = np.array([[float(r['fx']), float(r['fz'])] for r in got])
+  assert np.all(lo < f) and np.all(f < hi)
+  assert {r['flag'] for r in got} <= {'', *streaming.FLAGS}
+
+
+def test_a_run_without_calibration_sequences_streams_without_intervals(recordings, runs, tmp_path, capsys):
+  run, metrics = runs['gru_concat']
+  assert 'interval' not in metrics
+  out = tmp_path / 'f.csv'
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--checkpoint', 'latest',
+                      '--recording', str(recordings / 'raw' / metrics['sequences'][0]), '--out', str(out)]) == 0
+  assert 'no validation sequences to calibrate an interval on' in capsys.readouterr().err
+  rows = list(csv.DictReader(open(out)))
+  assert rows[0]['fx_lo'] == '' and float(rows[0]['ood']) >= 0  # the score needs no calibration sequences
+
+
+def test_frames_of_another_size_than_training_are_refused(runs):
+  loaded = streaming.load_run(runs['lstm_mfn'][0], 'latest')
+  (h, w), = loaded.calibration['frame_sizes']
+  meta = {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1}
+  with pytest.raises(streaming.RecordingError, match=f'is {w // 2}x{h // 2}, but .* was trained on {w}x{h} frames'):
+    streaming.init(loaded, np.zeros((h // 2, w // 2, 3), np.uint8), meta)
+  state = streaming.init(loaded, np.zeros((h, w, 3), np.uint8), meta)
+  with pytest.raises(streaming.RecordingError, match='the stream started with'):
+    streaming.step(loaded, state, np.zeros((h - 8, w, 3), np.uint8))
+  with pytest.raises(streaming.RecordingError, match='the background plate'):
+    streaming.init(loaded, np.zeros((h, w, 3), np.uint8), meta, background=np.zeros((h, w - 2, 3), np.uint8))
+
+
+def test_a_plate_from_the_first_frames_or_a_file(tmp_path):
+  import types  # pylint: disable=g-import-not-at-top
+  import cv2  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  frames = [(0.1 * t, rng.integers(0, 255, (6, 8, 3), dtype=np.uint8)) for t in range(7)]
+  args = types.SimpleNamespace(background=None, background_frames=3)
+  plate, rest = stream._plate(args, iter(frames))  # pylint: disable=protected-access
+  np.testing.assert_array_equal(plate, np.median(np.stack([f for _, f in frames[:3]]), 0).round())
+  assert [t for t, _ in rest] == [0.1 * t for t in range(3, 7)]  # the plate's frames are not estimated
+  cv2.imwrite(str(tmp_path / 'plate.png'), frames[0][1][..., ::-1])
+  args = types.SimpleNamespace(background=str(tmp_path / 'plate.png'), background_frames=0)
+  plate, _ = stream._plate(args, iter(frames))  # pylint: disable=protected-access
+  np.testing.assert_array_equal(plate, frames[0][1])
+  args.background_frames = 2
+  with pytest.raises(stream.ConfigError, match='give one of them'):
+    stream._plate(args, iter(frames))  # pylint: disable=protected-access
+  args = types.SimpleNamespace(background=None, background_frames=9)
+  with pytest.raises(stream.ConfigError, match='has only 7 frames'):
+    stream._plate(args, iter(frames))  # pylint: disable=protected-access
+
+
 def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
   rec = recordings / 'raw' / 'seq_0000'
   (tmp_path / 'empty').mkdir()
@@ -185,11 +251,9 @@ def test_stream_errors_are_one_line(recordings, runs, tmp_path, capsys):
   assert 'camera 9: cannot be opened' in capsys.readouterr().err
   assert stream.main(['cforce.stream', '--workdir', str(run), '--camera', '9']) == 2
   assert 'rig geometry' in capsys.readouterr().err
-  loaded = streaming.load_run(run, 'latest')
-  frame = np.zeros((48, 64, 3), np.uint8)
-  state = streaming.init(loaded, frame, {'tissue_angle_deg': -20.0, 'mm_per_px': 0.1})
-  with pytest.raises(streaming.RecordingError, match='the stream started with'):
-    streaming.step(loaded, state, np.zeros((40, 64, 3), np.uint8))
+  assert stream.main(['cforce.stream', '--workdir', str(run), '--recording', str(rec), '--background_frames',
+                      '3']) == 2
+  assert 'a recording brings its own background.png' in capsys.readouterr().err
 
 
 def test_annotated_video_and_plot(recordings, runs, tmp_path, monkeypatch, capsys):

@@ -231,6 +231,26 @@ def _read_frames(path: pathlib.Path) -> tuple[np.ndarray, pathlib.Path]:
   return np.stack(images).astype(np.uint8, copy=False), source
 
 
+def frame_size(path) -> tuple[int, int]:
+  """(height, width) of a recording's frames, read from its first frame alone."""
+  path = pathlib.Path(path)
+  frames_dir = path / FRAMES_DIR
+  if frames_dir.is_dir():
+    first = min((p for p in frames_dir.iterdir() if _PNG_NAME.match(p.name)), default=None)
+    if first is None:
+      raise RecordingError(frames_dir, "holds no numbered PNG frames (000000.png, ...)")
+    return tuple(_read_image(first).shape[:2])
+  videos = sorted(p for p in path.iterdir() if p.stem == "video" and p.suffix.lower() in _VIDEO_EXTS)
+  if not videos:
+    raise RecordingError(path, f"no video: expected {FRAMES_DIR}/000000.png ... or video.mkv/.avi/...")
+  cap = cv2.VideoCapture(str(videos[0]))
+  ok, bgr = cap.read()
+  cap.release()
+  if not ok:
+    raise RecordingError(videos[0], "video holds no readable frames")
+  return tuple(bgr.shape[:2])
+
+
 def _read_csv(path: pathlib.Path, columns: tuple[str, ...]) -> np.ndarray:
   if not path.exists():
     raise RecordingError(path, "missing")

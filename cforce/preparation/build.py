@@ -145,6 +145,19 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
     with np.load(entries[p.name], allow_pickle=False) as z:  # reads only the members asked for
       lengths[p.name] = int(z["length"])
       angle_missing[p.name] = int(z[cache_lib.STAT_PREFIX + "angle_missing"])
+  # A recording without the tip electrode in any frame would train on an angle of 0° throughout.
+  blind = [p for p in rec_dirs if angle_missing[p.name] >= lengths[p.name]]
+  if blind and skip_bad and len(blind) < len(rec_dirs):
+    for p in blind:
+      print(f"cforce: skipping {p.name}: the tip electrode is found in none of its frames", file=sys.stderr)
+    rec_dirs = [p for p in rec_dirs if p not in blind]
+    prints, lengths, angle_missing = ({p.name: d[p.name] for p in rec_dirs} for d in (prints, lengths, angle_missing))
+    identity_digest = params_lib.digest({"params": params, "recordings": prints})
+  elif blind:
+    raise RecordingError(blind[0], f"the tip electrode is found in none of its {lengths[blind[0].name]} frames "
+                         "(is the catheter in view, and the tip_angle thresholds right for this rig?)" +
+                         (f"; {len(blind) - 1} more recordings alike" if len(blind) > 1 else ""))
+  frame_sizes = sorted({recording_lib.frame_size(p) for p in rec_dirs})
   metadata = {
       **{k: params[k] for k in ("image_size", "flow_stack", "flow_bound", "flow_scale")},
       "params": params,
@@ -154,6 +167,7 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
       "num_frames": int(sum(lengths.values())),
       "lengths": lengths,
       "angle_missing": angle_missing,
+      "frame_sizes": [list(hw) for hw in frame_sizes],
       "cforce_version": cforce.__version__,
       "identity": identity_digest,
   }

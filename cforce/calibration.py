@@ -1,0 +1,244 @@
+"""Calibrated intervals around every estimate, and a score for inputs unlike the training data.
+
+**Intervals: split conformal over whole held-out sequences.** The calibration sequences are the run's
+validation split: the network never trained on them, and frames within a sequence are not
+exchangeable, so calibration takes whole sequences rather than frames from the training ones. Per
+axis a, the interval of a frame is
+
+    ŷ_a ± q_a(level) · s_a,     s_a = max(w_a · (1, |ŷ_x|, |ŷ_z|, d), floor_a)
+
+`s_a` is the frame's *scale*: with method 'scaled' its non-negative weights are a least-squares fit
+of the calibration frames' |error| on (1, |ŷ_x|, |ŷ_z|, d), where d is the frame's
+out-of-distribution score (below): errors grow with the force (near zero before contact, largest at
+the deepest press) and on frames unlike the training data. With 'constant' it is 1, a fixed-width
+band. The
+multiplier `q_a(level)` is the conformal quantile of |error| / s over the calibration frames: the
+⌈(n + 1)·level⌉-th smallest of the n scores. The scale reads only the frame's own estimate and
+geometry, so the interval is causal and the stream computes what evaluation does; the point estimate
+is never touched.
+
+Measured on docs/results.md's runs (three networks × 4 folds, 5 calibration sequences each): the
+scaled interval is 3.5 % narrower than the narrowest constant band with its coverage; with |ŷ| alone
+3.2 %, with the score alone 0.6 %, log-linear scales were wider than constant. About half the
+variance of |error| lies between sequences, which no per-frame scale sees.
+
+Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
+prediction holds across sequences only approximately; `coverage` measures what it is on the test
+split.
+
+**Out of distribution: a Mahalanobis distance of the frame's geometry.** Per frame, the shape moments
+(`cforce.preprocess.moments`), the tip angle and, where the pipeline reads it, the links reading. The
+training split's frames give their mean and a shrunk (Ledoit–Wolf) covariance; the score is the
+distance divided by √D (about 1 for a typical training frame). A frame is flagged when its score
+exceeds the 99th percentile of the calibration frames' scores, or when no tip electrode was found in
+it. A camera that moved, a lighting change that floods the background subtraction, or a catheter
+leaving the view move these numbers far from where the training data put them.
+
+Everything a run needs is one JSON file, RUN/calibration.json, written by `cforce.evaluate` (and by
+training's final evaluation) and read by `cforce.stream`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from cforce.errors import ConfigError
+from cforce.io import atomic_write_text, to_json
+from cforce.preprocess import moments
+
+FILE = 'calibration.json'
+LEVELS = (0.5, 0.8, 0.9, 0.95)  # the nominal levels evaluation reports
+METHODS = ('scaled', 'constant')
+OOD_QUANTILE = 0.99             # of the calibration frames' scores: the flag's threshold
+AXES = ('x', 'z')
+
+
+def scale_design(pred: np.ndarray, ood: np.ndarray) -> np.ndarray:
+  """(T, 2) estimates (N) and (T,) out-of-distribution scores -> (T, 4) float64 (1, |ŷ_x|, |ŷ_z|, d),
+  what the scale is a linear function of."""
+  pred = np.asarray(pred, np.float64)
+  return np.concatenate([np.ones((len(pred), 1)), np.abs(pred), np.asarray(ood, np.float64).reshape(-1, 1)],
+                        axis=1)
+
+
+def conformal_quantile(scores: np.ndarray, level: float) -> float:
+  """The ⌈(n + 1)·level⌉-th smallest of n scores (inf when that exceeds n): split conformal's
+  multiplier for coverage ≥ level on an exchangeable new point."""
+  s = np.sort(np.asarray(scores, np.float64).ravel())
+  k = math.ceil((len(s) + 1) * level)
+  return float(s[k - 1]) if k <= len(s) else float('inf')
+
+
+def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oods: Sequence[np.ndarray], *,
+                  method: str = 'scaled', levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+  """The interval model from calibration sequences (see module doc).
+
+  Args:
+    preds, targets: per sequence (T_i, 2) estimated and measured force, N.
+    oods: per sequence (T_i,) out-of-distribution scores (`ood_score`).
+    method: 'scaled' or 'constant'.
+    levels: the nominal coverages to hold multipliers for, each in (0, 1).
+
+  Returns:
+    JSON-ready {'method', 'num_sequences', 'num_frames', 'weights': {axis: [w0, .., w3]},
+    'floor': {axis: N}, 'multiplier': {axis: {str(level): q}}}.
+  """
+  if method not in METHODS:
+    raise ConfigError(f"interval.method: {method!r} is not one of {', '.join(METHODS)}")
+  if not preds:
+    raise ConfigError('interval calibration: no calibration sequences (the run has an empty validation split)')
+  from scipy import optimize  # pylint: disable=g-import-not-at-top
+  pred = np.concatenate([np.asarray(p, np.float64) for p in preds])
+  err = np.abs(pred - np.concatenate([np.asarray(t, np.float64) for t in targets]))
+  design = scale_design(pred, np.concatenate([np.asarray(o, np.float64) for o in oods]))
+  out: dict[str, Any] = {'method': method, 'num_sequences': len(preds), 'num_frames': int(len(pred)),
+                         'weights': {}, 'floor': {}, 'multiplier': {}}
+  for i, axis in enumerate(AXES):
+    # The floor keeps a frame with a zero estimate from getting a zero-width interval.
+    floor = max(0.1 * float(err[:, i].mean()), 1e-6)
+    if method == 'scaled':
+      w, _ = optimize.nnls(design, err[:, i])
+      if not np.any(w > 0):
+        w = np.array([float(err[:, i].mean()), 0.0, 0.0, 0.0])
+    else:
+      w = np.array([1.0, 0.0, 0.0, 0.0])
+      floor = 1.0
+    out['weights'][axis] = [float(v) for v in w]
+    out['floor'][axis] = floor
+    scores = err[:, i] / _scale(design, w, floor)
+    out['multiplier'][axis] = {str(float(lv)): conformal_quantile(scores, lv) for lv in levels}
+  return out
+
+
+def _scale(design: np.ndarray, w: Sequence[float], floor: float) -> np.ndarray:
+  return np.maximum(design @ np.asarray(w, np.float64), floor)
+
+
+def half_width(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray, level: float) -> np.ndarray:
+  """(T, 2) estimates and (T,) scores -> (T, 2) float64 half-widths (N) of the nominal `level` interval."""
+  key = str(float(level))
+  if key not in model['multiplier']['x']:
+    raise ConfigError(f"interval level {level}: not calibrated (calibrated: "
+                      f"{', '.join(model['multiplier']['x'])})")
+  design = scale_design(pred, ood)
+  return np.stack([model['multiplier'][a][key] * _scale(design, model['weights'][a], model['floor'][a])
+                   for a in AXES], axis=1)
+
+
+def interval(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray,
+             level: float) -> tuple[np.ndarray, np.ndarray]:
+  """(lo, hi), each (T, 2) float64 N, of the nominal `level` interval around (T, 2) estimates with
+  (T,) out-of-distribution scores."""
+  h = half_width(model, pred, ood, level)
+  pred = np.asarray(pred, np.float64)
+  return pred - h, pred + h
+
+
+def coverage(model: Mapping[str, Any], pred: np.ndarray, target: np.ndarray, ood: np.ndarray,
+             levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+  """Per axis and nominal level: the empirical coverage of the interval on (N, 2) frames, its mean
+  width (N) and that width as a multiple of the axis' MAE; and, as the yardstick of adaptivity, the
+  narrowest constant width that covers the same fraction of these frames (`constant_width`, N)."""
+  pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+  err = np.abs(pred - target)
+  out: dict[str, Any] = {}
+  for i, axis in enumerate(AXES):
+    mae = float(err[:, i].mean())
+    per = {}
+    for lv in levels:
+      h = half_width(model, pred, ood, lv)[:, i]
+      covered = float(np.mean(err[:, i] <= h))
+      width = float(np.mean(2 * h))
+      # The constant band with that coverage on these very frames: a bound no fixed width can beat.
+      const = 2 * float(np.quantile(err[:, i], covered, method='higher')) if covered > 0 else 0.0
+      per[str(float(lv))] = {'coverage': covered, 'mean_width': width,
+                             'width_over_mae': width / mae if mae > 0 else float('nan'),
+                             'constant_width': const}
+    out[axis] = per
+  return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Out of distribution.
+
+
+def ood_features(example: Mapping[str, np.ndarray]) -> np.ndarray:
+  """(T, D) float64 per-frame geometry of a prepared example (or of one streamed frame's outputs
+  stacked as T = 1): shape moments (6), tip angle (deg), and the links reading when present."""
+  parts = [moments.shape_moments(np.asarray(example['shape'])).astype(np.float64),
+           np.asarray(example['angle'], np.float64).reshape(-1, 1)]
+  if 'links' in example:
+    parts.append(np.asarray(example['links'], np.float64).reshape(len(parts[1]), -1))
+  return np.concatenate(parts, axis=1)
+
+
+def fit_ood(train: Sequence[np.ndarray], calibration: Sequence[np.ndarray]) -> dict[str, Any]:
+  """The OOD model: mean and shrunk inverse covariance of the training frames' (T_i, D) features,
+  and the flag threshold from the calibration frames (see module doc)."""
+  from sklearn import covariance  # pylint: disable=g-import-not-at-top
+  x = np.concatenate([np.asarray(f, np.float64) for f in train])
+  scale = x.std(0)
+  scale[scale == 0] = 1.0
+  lw = covariance.LedoitWolf().fit(x / scale)
+  model = {'mean': lw.location_ * scale, 'scale': scale, 'precision': lw.precision_}
+  cal = np.concatenate([np.asarray(f, np.float64) for f in calibration]) if calibration else x
+  model['threshold'] = float(np.quantile(ood_score(model, cal), OOD_QUANTILE))
+  return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in model.items()}
+
+
+def ood_score(model: Mapping[str, Any], features: np.ndarray) -> np.ndarray:
+  """(T, D) features -> (T,) float64 Mahalanobis distance / √D to the training frames (~1: typical)."""
+  z = (np.asarray(features, np.float64) - np.asarray(model['mean'])) / np.asarray(model['scale'])
+  d2 = np.einsum('td,de,te->t', z, np.asarray(model['precision']), z)
+  return np.sqrt(np.maximum(d2, 0.0) / z.shape[1])
+
+
+# --------------------------------------------------------------------------------------------------
+# The run's file.
+
+
+def save(workdir: str | os.PathLike, calibration: Mapping[str, Any]) -> pathlib.Path:
+  path = pathlib.Path(workdir) / FILE
+  atomic_write_text(path, to_json(dict(calibration), indent=1) + '\n')
+  return path
+
+
+def load(workdir: str | os.PathLike) -> dict[str, Any] | None:
+  """RUN/calibration.json, or None when the run has none yet."""
+  path = pathlib.Path(workdir) / FILE
+  if not path.is_file():
+    return None
+  try:
+    cal = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ConfigError(f'{path}: not valid JSON ({e.msg}); run python -m cforce.evaluate --workdir '
+                      f'{workdir} to write it again') from None
+  if not isinstance(cal, dict) or 'intervals' not in cal:
+    raise ConfigError(f'{path}: not a cforce calibration file')
+  return cal
+
+
+def summary(m: Mapping[str, Any]) -> str:
+  """One or two lines on an evaluation's interval and flags (`cforce.evaluate`'s metrics)."""
+  lines = []
+  iv = m.get('interval')
+  if iv:
+    key = str(float(iv['level']))
+    c = iv['coverage']
+    lines.append(
+        f"  {100 * iv['level']:.0f} % interval ({iv['method']}, calibrated on {len(iv['calibration_sequences'])} "
+        f"validation sequences): covers " + ', '.join(f"{a.upper()} {100 * c[a][key]['coverage']:.1f} %" for a in AXES) +
+        ' of the frames; mean width ' + ', '.join(
+            f"{a.upper()} {c[a][key]['mean_width']:.4f} N ({c[a][key]['width_over_mae']:.1f}× MAE; constant band "
+            f"with that coverage {c[a][key]['constant_width']:.4f} N)" for a in AXES) +
+        (' — in sample: the validation split is what it was calibrated on' if iv.get('in_sample') else ''))
+  if 'ood' in m:
+    lines.append(f"  out of distribution: {100 * m['ood']['flagged_fraction']:.1f} % of the frames above the "
+                 f"threshold {m['ood']['threshold']:.2f}")
+  return '\n'.join(lines)

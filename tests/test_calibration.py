@@ -1,0 +1,100 @@
+"""cforce.calibration: split-conformal intervals hold their nominal coverage on exchangeable sequences
+and adapt to the error's scale; the out-of-distribution score is scipy's Mahalanobis distance."""
+
+import numpy as np
+import pytest
+from scipy.spatial import distance
+
+from cforce import calibration
+from cforce.errors import ConfigError
+
+
+def _sequences(rng, n, length=60):
+  """n sequences whose Laplace error grows with the true |force| and with a per-frame score d:
+  (preds, targets, scores)."""
+  preds, targets, scores = [], [], []
+  for _ in range(n):
+    force = np.stack([0.2 * np.sin(np.linspace(0, 3, length) + rng.uniform(0, 3)),
+                      np.abs(0.3 * np.sin(np.linspace(0, 2, length)))], axis=1) * rng.uniform(0.5, 1.5)
+    d = rng.uniform(0.5, 2.0, length)
+    scale = 0.001 + 0.08 * np.abs(force) + 0.005 * d[:, None]
+    preds.append(force)
+    targets.append(force + rng.laplace(size=force.shape) * scale)
+    scores.append(d)
+  return preds, targets, scores
+
+
+def test_conformal_quantile_is_the_rank_of_split_conformal():
+  scores = np.arange(1.0, 11.0)  # n = 10
+  assert calibration.conformal_quantile(scores, 0.5) == 6.0     # ceil(11 · 0.5) = 6th smallest
+  assert calibration.conformal_quantile(scores, 0.9) == 10.0    # ceil(9.9) = 10th
+  assert calibration.conformal_quantile(scores, 0.95) == float('inf')  # ceil(10.45) = 11 > n
+
+
+@pytest.mark.parametrize('method', calibration.METHODS)
+def test_nominal_coverage_on_new_sequences(method):
+  rng = np.random.default_rng(0)
+  model = calibration.fit_intervals(*_sequences(rng, 30), method=method)
+  preds, targets, scores = _sequences(rng, 200)
+  cov = calibration.coverage(model, np.concatenate(preds), np.concatenate(targets), np.concatenate(scores))
+  for axis in 'xz':
+    for level in calibration.LEVELS:
+      assert abs(cov[axis][str(level)]['coverage'] - level) < 0.03, (method, axis, level, cov[axis][str(level)])
+
+
+def test_scaled_intervals_find_the_true_scale_and_beat_every_constant_band():
+  rng = np.random.default_rng(1)
+  cal = _sequences(rng, 30)
+  scaled = calibration.fit_intervals(*cal, method='scaled')
+  constant = calibration.fit_intervals(*cal, method='constant')
+  # |Laplace(b)| has mean b: the fitted scale is the true one, 0.001 + 0.08 |F| + 0.005 d.
+  np.testing.assert_allclose(scaled['weights']['x'], [0.001, 0.08, 0.0, 0.005], atol=0.004)
+  np.testing.assert_allclose(scaled['weights']['z'], [0.001, 0.0, 0.08, 0.005], atol=0.01)  # |Fx|, |Fz| correlate
+  preds, targets, scores = (np.concatenate(x) for x in _sequences(rng, 200))
+  s = calibration.coverage(scaled, preds, targets, scores)['z']['0.9']
+  c = calibration.coverage(constant, preds, targets, scores)['z']['0.9']
+  ideal = 2 * np.log(10) * np.mean(0.001 + 0.08 * np.abs(preds[:, 1]) + 0.005 * scores)  # true scale, 90 %
+  assert s['mean_width'] < 1.03 * ideal
+  assert s['mean_width'] < 0.97 * s['constant_width']
+  # A constant band is its own narrowest constant band of that coverage.
+  assert c['mean_width'] == pytest.approx(c['constant_width'], rel=0.02)
+
+
+def test_interval_is_centred_on_the_estimate_and_orders_its_levels():
+  rng = np.random.default_rng(2)
+  model = calibration.fit_intervals(*_sequences(rng, 10))
+  pred, score = np.array([[0.1, 0.2], [-0.3, 0.0]]), np.array([1.0, 3.0])
+  lo, hi = calibration.interval(model, pred, score, 0.9)
+  np.testing.assert_allclose((lo + hi) / 2, pred, atol=1e-15)
+  widths = [calibration.half_width(model, pred, score, lv) for lv in calibration.LEVELS]
+  assert all(np.all(a < b) for a, b in zip(widths, widths[1:]))
+  with pytest.raises(ConfigError, match='not calibrated'):
+    calibration.interval(model, pred, score, 0.42)
+  with pytest.raises(ConfigError, match='not one of'):
+    calibration.fit_intervals(*_sequences(rng, 2), method='quantile')
+
+
+def test_ood_score_is_mahalanobis_and_separates_shifted_frames():
+  rng = np.random.default_rng(3)
+  mix = rng.normal(size=(11, 11))
+  train = [rng.normal(size=(50, 11)) @ mix for _ in range(20)]
+  model = calibration.fit_ood(train, train[:5])
+  x = rng.normal(size=(400, 11)) @ mix
+  vi = np.asarray(model['precision']) / np.outer(model['scale'], model['scale'])
+  ref = [distance.mahalanobis(r, model['mean'], vi) / np.sqrt(11) for r in x]
+  np.testing.assert_allclose(calibration.ood_score(model, x), ref, rtol=1e-9)
+  normal = calibration.ood_score(model, x)
+  assert 0.7 < np.median(normal) < 1.3
+  shifted = calibration.ood_score(model, x + 3 * np.asarray(model['scale']))
+  assert np.min(shifted) > np.max(normal) and np.mean(normal > model["threshold"]) < 0.04
+
+
+def test_ood_features_of_a_prepared_example():
+  shape = np.zeros((3, 8, 8, 3), np.uint8)
+  shape[:, 2:4, 1:7] = 200
+  f = calibration.ood_features({'shape': shape, 'angle': np.array([1.0, 2.0, 3.0], np.float32),
+                                'links': np.ones((3, 4), np.float32)})
+  assert f.shape == (3, 11) and f.dtype == np.float64
+  np.testing.assert_allclose(f[:, 6], [1.0, 2.0, 3.0])
+  np.testing.assert_allclose(f[0, 0], 12 / 64)  # the area fraction of the moments
+  assert calibration.ood_features({'shape': shape, 'angle': np.zeros(3)}).shape == (3, 7)
