@@ -96,14 +96,24 @@ def describe(mesh: Mesh) -> dict[str, Any]:
 # Many processes (hosts): JAX's own distributed runtime.
 
 
+JOIN_TIMEOUT_S = 300       # how long a process waits for the others to join the job
+HEARTBEAT_TIMEOUT_S = 60   # how long the job waits on a silent process before it stops every process
+
+
 def initialize(coordinator_address: str = '', num_processes: int = 0, process_id: int = -1,
-               auto: bool = False) -> bool:
+               auto: bool = False, join_timeout_s: int = JOIN_TIMEOUT_S) -> bool:
   """Joins this process to a multi-process JAX job (`jax.distributed.initialize`); returns whether it did.
 
   With `coordinator_address` (host:port of process 0), `num_processes` and `process_id` the job is
   described explicitly; with `auto` JAX detects it from the cluster (SLURM, Open MPI, Cloud TPU).
   Neither: a single-process run, nothing to do. Must come before anything asks JAX for devices. CPU
   processes exchange data over gloo.
+
+  A process says on stderr that it is waiting for the others; when they have not all joined within
+  `join_timeout_s`, it stops with one line saying so (exit 2). Once running, a process that dies or
+  hangs is noticed by the runtime's heartbeats within HEARTBEAT_TIMEOUT_S, and the runtime stops the
+  others (natively, with its own message); the run resumes from its latest checkpoint when the same
+  command is started again on every process.
   """
   if not (coordinator_address or auto):
     if num_processes > 1 or process_id >= 0:
@@ -115,11 +125,32 @@ def initialize(coordinator_address: str = '', num_processes: int = 0, process_id
   jax.config.update('jax_cpu_collectives_implementation', 'gloo')
   kwargs = (dict(coordinator_address=coordinator_address, num_processes=int(num_processes),
                  process_id=int(process_id)) if coordinator_address else {})
+  where = coordinator_address or 'the cluster environment'
+  import sys  # pylint: disable=g-import-not-at-top
+  who = f'process {process_id} of {num_processes}' if coordinator_address else 'this process'
+  print(f'cforce: {who} joining the job at {where}; waiting up to {join_timeout_s} s for the others '
+        '(--join_timeout)', file=sys.stderr, flush=True)
+  # The runtime's own deadline ends the process natively with a stack dump; this timer says what
+  # happened in one line and exits first.
+  import os  # pylint: disable=g-import-not-at-top
+  import threading  # pylint: disable=g-import-not-at-top
+
+  def give_up():
+    print(f'cforce: error: {where}: not every process of the job joined within {join_timeout_s} s ({who}); '
+          'start the others with the same --coordinator_address and --num_processes, or raise --join_timeout',
+          file=sys.stderr, flush=True)
+    os._exit(2)  # pylint: disable=protected-access
+
+  timer = threading.Timer(float(join_timeout_s), give_up)
+  timer.daemon = True
+  timer.start()
   try:
-    jax.distributed.initialize(**kwargs)
+    jax.distributed.initialize(**kwargs, initialization_timeout=int(join_timeout_s) + 60,
+                               heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S)
   except (RuntimeError, ValueError) as e:
-    where = coordinator_address or 'the cluster environment'
     raise ConfigError(f'{where}: could not start the distributed runtime ({str(e).splitlines()[0]})') from None
+  finally:
+    timer.cancel()
   return True
 
 

@@ -69,6 +69,8 @@ def _define_flags(argv: Sequence[str]):
                       '(jax.distributed)', flag_values=fv)
   flags.DEFINE_integer('num_processes', 0, 'multi-process run: number of processes', flag_values=fv)
   flags.DEFINE_integer('process_id', -1, 'multi-process run: this process, 0 .. num_processes-1', flag_values=fv)
+  flags.DEFINE_integer('join_timeout', parallel.JOIN_TIMEOUT_S, 'multi-process run: seconds to wait for every '
+                       'process to join before stopping with a message', flag_values=fv)
   flags.DEFINE_boolean('distributed_auto', False, 'multi-process run described by the cluster (SLURM, Open MPI, '
                        'TPU): jax.distributed detects it', flag_values=fv)
   return fv, holder
@@ -97,7 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise ConfigError('--workdir: required (the run directory)')
   experiment.enable_compilation_cache()
   distributed = parallel.initialize(fv.coordinator_address, fv.num_processes, fv.process_id,
-                                    fv.distributed_auto)
+                                    fv.distributed_auto, fv.join_timeout)
   if distributed and fv.folds:
     raise ConfigError('--folds: one process at a time (train the folds one after the other instead)')
   if fv.folds:

@@ -122,3 +122,14 @@ def test_mesh_size_and_the_distributed_flags_are_checked():
     parallel.initialize(num_processes=2, process_id=0)
   with pytest.raises(ConfigError, match='need 0 <= id < number of processes'):
     parallel.initialize('localhost:1', num_processes=2, process_id=2)
+
+
+def test_a_process_whose_peers_never_join_stops_with_one_line(tmp_path):
+  p = _train(tmp_path / 'none', tmp_path / 'run', 1, f'--coordinator_address=localhost:{_free_port()}',
+             '--num_processes=2', '--process_id=0', '--join_timeout=3', host_devices=0)
+  _, err = p.communicate(timeout=120)
+  assert p.returncode == 2, err[-2000:]
+  lines = err.strip().splitlines()
+  assert 'waiting up to 3 s for the others' in lines[0]
+  assert lines[-1].startswith('cforce: error: localhost:') and 'not every process of the job joined within 3 s' in lines[-1]
+  assert not any('stack trace' in l for l in lines)
