@@ -28,6 +28,11 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   train.early_stopping_patience [epochs, 0 = off], train.keep_checkpoints, train.log_train_mae,
   train.window [frames; random training windows, 0 = whole sequences],
   train.evaluate (run the test-split evaluation when training ends),
+  train.init_from          a run directory to start from (fine-tuning a run on new recordings): its
+                           parameters from train.init_checkpoint ('best', 'latest' or a step), a fresh
+                           optimiser; train.init_stats 'source' keeps its standardisation statistics
+                           (the network starts as exactly that network), 'data' re-estimates them on
+                           this run's training split (inputs of another scale on a new rig)
   train.devices            data-parallel over this many devices (0 = every device JAX sees; the batch
                            is split along its sequences, cforce.parallel)
   interval.level           nominal coverage of the per-frame interval written beside every estimate
@@ -105,6 +110,9 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.train.keep_checkpoints = 3
   c.train.evaluate = True
   c.train.devices = 0
+  c.train.init_from = ''            # a run directory: start from its parameters (fine-tuning)
+  c.train.init_checkpoint = 'best'  # which of its checkpoints: 'best', 'latest' or a step
+  c.train.init_stats = 'source'     # 'source': its standardisation statistics; 'data': this run's
 
   c.interval = ml_collections.ConfigDict()
   c.interval.level = 0.9            # nominal coverage of the interval in predictions.csv and the stream

@@ -329,13 +329,55 @@ def update_progress(progress: Mapping, val: float, epoch: int, patience: int) ->
 # The parts of a run.
 
 
+INIT_STATS = ('source', 'data')
+
+
+def warm_start(config, state: State, model, tx, batch: Batch) -> State:
+  """A fresh `state` whose parameters (and, with train.init_stats 'source', standardisation and
+  BatchNorm statistics) are those of the run at train.init_from; the optimiser starts afresh.
+
+  Raises CheckpointError naming the source when it is not a run or holds another network."""
+  src = pathlib.Path(config.train.init_from)
+  if config.train.init_stats not in INIT_STATS:
+    raise ConfigError(f"train.init_stats: {config.train.init_stats!r} is not one of {', '.join(INIT_STATS)}")
+  src_config = ckpt_lib.load_config(src)
+  b, sb = config.model.backbone, src_config.model.backbone
+  if b.frozen and not b.weights and src_config.seed != config.seed:
+    raise ConfigError(f'train.init_from: {src} was trained on the features of a random backbone drawn '
+                      f'with seed {src_config.seed}; this run draws it with seed {config.seed}: use --config.seed='
+                      f'{src_config.seed}')
+  if (b.frozen, b.weights, b.get('weights_flow', '')) != (sb.frozen, sb.weights, sb.get('weights_flow', '')):
+    raise ConfigError(f'train.init_from: {src} has other backbone settings (model.backbone.frozen/weights)')
+  checkpoint = config.train.init_checkpoint
+  checkpoint = int(checkpoint) if str(checkpoint).isdigit() else str(checkpoint)
+  variables, step = experiment.restore_variables(src, config, model, batch, checkpoint)
+  variables = dict(variables)
+  params = variables.pop('params')
+  model_state = dict(state.get('model_state', {}))
+  for k, v in variables.items():
+    if k != 'stats' or config.train.init_stats == 'source':
+      model_state[k] = v
+  what = ('its standardisation statistics' if config.train.init_stats == 'source' else
+          "standardisation statistics re-estimated on this run's training split")
+  print(f'cforce: starting from {src} (step {step}): its parameters, {what}', file=sys.stderr)
+  out = {**state, 'params': params, 'opt_state': tx.init(params)}
+  if model_state:
+    out['model_state'] = model_state
+  return out
+
+
 def create_state(config, workdir: pathlib.Path, model, tx, data: experiment.Data, ckpts) -> tuple[State, dict]:
-  """(device state, progress): fresh, or the latest checkpoint's."""
+  """(device state, progress): the latest checkpoint's; else fresh, or started from train.init_from."""
   _, first = experiment.batches_of(data, data.split.train[:1], config)
+  batch = next(first)
   stats = experiment.data_statistics(data, config)
-  state = init_state(config, model, tx, next(first), stats, experiment.linear_start(data, config, stats))
+  resuming = ckpts.latest_step() is not None
+  linear = None if config.train.init_from else experiment.linear_start(data, config, stats)
+  state = init_state(config, model, tx, batch, stats, linear)
+  if config.train.init_from and not resuming:
+    state = warm_start(config, state, model, tx, batch)
   progress = new_progress()
-  if ckpts.latest_step() is not None:
+  if resuming:
     saved, step = ckpts.restore({**state, **_progress_arrays(progress)}, 'latest')
     state = {k: v for k, v in saved.items() if k not in PROGRESS}
     progress = {k: (bool(saved[k]) if k == 'stopped' else PROGRESS[k](saved[k]).item()) for k in PROGRESS}

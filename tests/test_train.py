@@ -473,3 +473,35 @@ def test_the_linear_path_starts_at_the_ridge_fit(data_dir):
   np.testing.assert_array_equal(state['params']['geometry_skip']['kernel'], start['kernel'])
   config.model.geometry_skip_init = 'random'
   assert experiment.linear_start(data, config, stats) is None
+
+
+def test_a_run_starts_from_another_runs_parameters(data_dir, tmp_path, capsys):
+  """train.init_from: with a negligible learning rate the new run is the source network (same parameters,
+  same statistics, same predictions); 'data' statistics are this run's; another network is refused."""
+  src = tmp_path / 'src'
+  training.train(experiment.resolve_config(_config(data_dir, epochs=2)), src)
+  c = _config(data_dir, epochs=1)
+  c.train.init_from, c.optim.learning_rate = str(src), 1e-12
+  state, _ = training.train(experiment.resolve_config(c), tmp_path / 'tuned')
+  assert f'starting from {src}' in capsys.readouterr().err
+  raw, _ = checkpoint.Checkpoints(src).restore_raw('best')
+  for a, b in zip(_leaves(state['params']), _leaves(raw['params'])):
+    np.testing.assert_allclose(a, b, atol=1e-8)
+  for a, b in zip(_leaves(state['model_state']['stats']), _leaves(raw['model_state']['stats'])):
+    np.testing.assert_array_equal(a, b)
+
+  c.train.init_stats, c.data.train_sequences = 'data', 3
+  config = experiment.resolve_config(c)
+  state, _ = training.train(config, tmp_path / 'restat')
+  want = experiment.data_statistics(experiment.load_data(config), config)
+  got = state['model_state']['stats']
+  np.testing.assert_allclose(np.asarray(got['angle_mean']), want['angle_mean'], rtol=1e-6)
+  assert not np.allclose(np.asarray(got['angle_mean']), np.asarray(raw['model_state']['stats']['angle_mean']))
+
+  other = _config(data_dir, epochs=1, network='lstm_flow')
+  other.train.init_from = str(src)
+  with pytest.raises(checkpoint.CheckpointError, match='another model'):
+    training.train(experiment.resolve_config(other), tmp_path / 'other')
+  c.seed = 5
+  with pytest.raises(ConfigError, match='use --config.seed=0'):
+    training.train(experiment.resolve_config(c), tmp_path / 'seeded')
