@@ -35,5 +35,5 @@ def get_config():
   c = configs.small('lstm_mfn')
   c.data.raw_dir = 'data/raw/demo'
   c.data.dir = 'data/prepared/demo'
-  c.data.sim_num_sequences = 24
+  c.data.sim_num_sequences = 40
   return c

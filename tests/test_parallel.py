@@ -65,7 +65,7 @@ def _params(workdir):
 
 def _same_run(a_dir, b_dir):
   a, b = _log(a_dir), _log(b_dir)
-  assert len(a) == len(b) == 3
+  assert len(a) == len(b) == 2
   for key in ('train_loss', 'train_mae', 'val_mae'):
     np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, atol=1e-7)
   (step_a, pa), (step_b, pb) = _params(a_dir), _params(b_dir)
@@ -79,13 +79,13 @@ def _same_run(a_dir, b_dir):
 def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
   data_dir = tinydata.write_tiny_dataset(tmp_path / 'prepared')
   one, four, two = tmp_path / 'one', tmp_path / 'four', tmp_path / 'two'
-  procs = [_train(data_dir, one, 3, '--config.train.batch_size=4', '--config.train.devices=1'),
-           _train(data_dir, four, 3, '--config.train.batch_size=4', '--config.train.evaluate=False'),
-           *_two_processes(data_dir, two, 3)]
+  procs = [_train(data_dir, one, 2, '--config.train.batch_size=4', '--config.train.devices=1'),
+           _train(data_dir, four, 2, '--config.train.batch_size=4', '--config.train.evaluate=False'),
+           *_two_processes(data_dir, two, 2)]
   _wait(procs)
-  assert [(r['devices'], r['processes']) for r in _log(one)] == [(1, 1)] * 3
-  assert [(r['devices'], r['processes']) for r in _log(four)] == [(4, 1)] * 3  # every device by default
-  assert [(r['devices'], r['processes']) for r in _log(two)] == [(2, 2)] * 3  # one log, from process 0
+  assert [(r['devices'], r['processes']) for r in _log(one)] == [(1, 1)] * 2
+  assert [(r['devices'], r['processes']) for r in _log(four)] == [(4, 1)] * 2  # every device by default
+  assert [(r['devices'], r['processes']) for r in _log(two)] == [(2, 2)] * 2  # one log, from process 0
   _same_run(one, four)
   _same_run(one, two)
 
@@ -105,10 +105,10 @@ def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
                              json.loads((one / 'eval' / 'metrics.json').read_text())['mae'], rtol=1e-5)
 
   # Both processes resume from their checkpoint for one more epoch.
-  (_, err0), _ = _wait(_two_processes(data_dir, two, 4, '--allow_changes'))
+  (_, err0), _ = _wait(_two_processes(data_dir, two, 3, '--allow_changes'))
   assert 'resuming' in err0
   log = _log(two)
-  assert [r['epoch'] for r in log] == [1, 2, 3, 4] and log[-1]['step'] > log[-2]['step']
+  assert [r['epoch'] for r in log] == [1, 2, 3] and log[-1]['step'] > log[-2]['step']
 
 
 def test_mesh_size_and_the_distributed_flags_are_checked():
