@@ -253,7 +253,8 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
   """Fig 8 box plot and a Table IV/V markdown table of several evaluated runs; returns the table.
 
   The median and ridge baselines (fitted on each run's training split) are rows of their own, and
-  every network row gives its MAE as a multiple of both. Runs evaluated on the same frames share one
+  every network row gives its MAE as a multiple of both, and, where every run has one, its
+  interval's coverage and mean width per axis. Runs evaluated on the same frames share one
   pair of baseline rows; otherwise each run's baselines are listed under its name.
   """
   out_dir = pathlib.Path(out_dir)
@@ -267,11 +268,15 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
     config = ckpt_lib.load_config(d)
     pred, target = read_predictions(path)
     base = {b: read_predictions(path, b)[0] for b in BASELINES + OPTIONAL + REFERENCES if _has_column(path, b)}
+    if _has_column(path, 'lo'):
+      base['lo'], base['hi'] = read_predictions(path, 'lo')[0], read_predictions(path, 'hi')[0]
     runs.append((d, config, pred, target, base))
   refs = [b for b in OPTIONAL + REFERENCES if all(b in r[4] for r in runs)]
+  bands = all('lo' in r[4] for r in runs)
   header = ('| Run | Network | Fusion | Modality | MAE (N) | MSE (N²) | RMSE (N) | ' +
             ''.join(f'MAE / {b} | ' for b in BASELINES + tuple(refs)) +
-            'Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |')
+            'Mean (N) | Q1 (N) | Median (N) | Q3 (N) | Min (N) | Max (N) | IQR (N) |' +
+            (' interval covers X / Z | interval width X / Z (N) |' if bands else ''))
   shared = all(r[3].shape == runs[0][3].shape and np.array_equal(r[3], runs[0][3]) and
                all(np.allclose(r[4][b], runs[0][4][b]) for b in BASELINES) for r in runs)
   for d, config, pred, target, base in runs:
@@ -282,16 +287,21 @@ def compare(workdirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -
     base_m = {b: metrics_lib.error_metrics(base[b], target) for b in BASELINES + tuple(refs)}
     ratios = ' | '.join(f'{m["mae"] / base_m[b]["mae"]:.2f}×' for b in BASELINES + tuple(refs))
     abs_errors[label] = np.abs(pred - target).ravel()
-    net_rows.append(_table_row(label, row_labels(config), m, ratios))
+    row = _table_row(label, row_labels(config), m, ratios)
+    if bands:
+      covers = np.mean((base['lo'] <= target) & (target <= base['hi']), axis=0)
+      width = np.mean(base['hi'] - base['lo'], axis=0)
+      row += f' {100 * covers[0]:.1f} % / {100 * covers[1]:.1f} % | {width[0]:.4f} / {width[1]:.4f} |'
+    net_rows.append(row)
     for b in BASELINES + tuple(refs):
       kind = 'baseline' if b in BASELINES + OPTIONAL else 'reference'
       name = f'{b} {kind}' if shared else f'{label}: {b} {kind}'
       if name not in base_rows:
         base_rows[name] = _table_row(name, ('-', '-', 'train split'), base_m[b],
-                                     ' | '.join('-' for _ in BASELINES + tuple(refs)))
+                                     ' | '.join('-' for _ in BASELINES + tuple(refs))) + (' - | - |' if bands else '')
         abs_errors[name] = np.abs(base[b] - target).ravel()
   plots.error_boxplot(out_dir / 'boxplot.png', abs_errors)
-  table = '\n'.join([header, '|' + '---|' * (14 + len(refs)), *net_rows, *base_rows.values()]) + '\n'
+  table = '\n'.join([header, '|' + '---|' * (14 + len(refs) + 2 * bands), *net_rows, *base_rows.values()]) + '\n'
   atomic_write_text(out_dir / 'table.md', table)
   return table
 

@@ -60,8 +60,21 @@ def test_metrics_equal_numpy_from_saved_predictions(runs):
   b = m['abs_error']
   np.testing.assert_allclose([b['q1'], b['median'], b['q3'], b['iqr'], b['min'], b['max']],
                              [q1, med, q3, q3 - q1, a.min(), a.max()], rtol=1e-6, atol=1e-12)
-  for f in ('force_longest.png', 'force_shortest.png', 'error_histogram.png'):
+  for f in ('force_longest.png', 'force_shortest.png', 'error_histogram.png', 'calibration.png'):
     assert (workdir / 'eval' / f).stat().st_size > 1000
+  # The interval columns give the coverage and width metrics.json reports at the nominal 90 %.
+  lo, _ = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', 'lo')
+  hi, _ = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', 'hi')
+  iv = m['interval']
+  assert iv['level'] == 0.9 and iv['method'] == 'scaled' and iv['calibration_sequences']
+  assert not set(iv['calibration_sequences']) & set(m['sequences'])
+  for i, axis in enumerate('xz'):
+    got = iv['coverage'][axis]['0.9']
+    np.testing.assert_allclose(got['coverage'], np.mean((lo[:, i] <= target[:, i]) & (target[:, i] <= hi[:, i])))
+    np.testing.assert_allclose(got['mean_width'], np.mean(hi[:, i] - lo[:, i]), rtol=1e-6)
+    assert np.all(lo[:, i] < pred[:, i]) and np.all(pred[:, i] < hi[:, i])
+  cal = json.loads((workdir / 'calibration.json').read_text())
+  assert cal['checkpoint_step'] == m['step'] and cal['intervals']['method'] == 'scaled'
   # The test split is the longest and the shortest sequence (tiny: 1 + 1).
   assert len(m['sequences']) == 2
   assert res['test']['mae'] == pytest.approx(m['mae'])
@@ -113,6 +126,7 @@ def test_cli_latest_and_compare(runs, capsys):
   table = capsys.readouterr().out
   rows = [l for l in table.splitlines() if l.startswith('| a ') or l.startswith('| b ')]
   assert len(rows) == 2 and '| LSTMs | - | Shape |' in rows[0]
+  assert 'interval covers X / Z' in table.splitlines()[0] and ' % / ' in rows[0]
   ma = json.loads((wa / 'eval' / 'metrics.json').read_text())
   assert f'{ma["mae"]:.4f}' in rows[0]
   assert f'{ma["ratio"]["median"]:.2f}×' in rows[0] and f'{ma["ratio"]["ridge"]:.2f}×' in rows[0]
