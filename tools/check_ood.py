@@ -5,9 +5,10 @@
 Streams the run's test recordings as they are (normal frames) and three times altered from a third
 of the way in (unusual frames), the way a rig goes wrong during a session:
 
-  lighting   the exposure jumps: every pixel × 1.6 (clipped)
-  camera     the camera is knocked: the image shifts by 6 % of its width and 4 % of its height
-  leaving    the catheter leaves the view: the image slides sideways by 8 % of its width a frame
+  lighting        the exposure jumps: every pixel × 1.6 (clipped); lighting_mild: × 1.2
+  camera          the camera is knocked: the image shifts by 6 % of its width and 4 % of its
+                  height; camera_mild: by 2 % and 1.5 %
+  leaving         the catheter leaves the view: the image slides sideways by 8 % of its width a frame
 
 and prints, per alteration and over all, the AUROC of the score (frames without a tip electrode
 rank highest, as the stream flags them) and the fraction of each kind of frame the stream flags.
@@ -32,7 +33,9 @@ from cforce import streaming  # noqa: E402
 from cforce.data import recording as recording_lib  # noqa: E402
 from cforce.errors import ConfigError, cli_main  # noqa: E402
 
-KINDS = ('lighting', 'camera', 'leaving')
+KINDS = ('lighting', 'lighting_mild', 'camera', 'camera_mild', 'leaving')
+_GAIN = {'lighting': 1.6, 'lighting_mild': 1.2}
+_SHIFT = {'camera': (0.06, 0.04), 'camera_mild': (0.02, 0.015)}
 
 
 def alter(frames: np.ndarray, kind: str, start: int) -> np.ndarray:
@@ -41,10 +44,11 @@ def alter(frames: np.ndarray, kind: str, start: int) -> np.ndarray:
   out = frames.copy()
   h, w = frames.shape[1:3]
   for t in range(start, len(frames)):
-    if kind == 'lighting':
-      out[t] = np.clip(frames[t].astype(np.float32) * 1.6, 0, 255).astype(np.uint8)
+    if kind in _GAIN:
+      out[t] = np.clip(frames[t].astype(np.float32) * _GAIN[kind], 0, 255).astype(np.uint8)
       continue
-    dx, dy = (0.06 * w, 0.04 * h) if kind == 'camera' else (0.08 * w * (t - start + 1), 0.0)
+    fx, fy = _SHIFT.get(kind, (0.08 * (t - start + 1), 0.0))
+    dx, dy = fx * w, fy * h
     m = np.float32([[1, 0, dx], [0, 1, dy]])
     out[t] = cv2.warpAffine(frames[t], m, (w, h), borderMode=cv2.BORDER_REPLICATE)
   return out
@@ -109,8 +113,8 @@ def main(argv=None) -> int:
   result['auroc_all'] = auroc(normal_all, np.concatenate([np.concatenate(unusual[k]) for k in KINDS]))
   print(f"normal frames: {result['normal_frames']}, flagged {100 * result['normal_flagged']:.1f} %")
   for k, r in result['kinds'].items():
-    print(f"{k:9s} {r['frames']:4d} frames  AUROC {r['auroc']:.3f}  flagged {100 * r['flagged']:.1f} %")
-  print(f"all       AUROC {result['auroc_all']:.3f}")
+    print(f"{k:13s} {r['frames']:4d} frames  AUROC {r['auroc']:.3f}  flagged {100 * r['flagged']:.1f} %")
+  print(f"all           AUROC {result['auroc_all']:.3f}")
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(result, indent=2) + '\n')
   return 0
