@@ -30,8 +30,8 @@ split.
 (`cforce.preprocess.moments`), the tip angle and, where the pipeline reads it, the links reading. The
 training split's frames give their mean and a shrunk (Ledoit–Wolf) covariance; the score is the
 distance divided by √D (about 1 for a typical training frame). A frame is flagged when its score
-exceeds the 99th percentile of the calibration frames' scores, or when no tip electrode was found in
-it. A camera that moved, a lighting change that floods the background subtraction, or a catheter
+exceeds the 99th percentile of held-out scores (each training sequence scored by the model fitted
+without it, and the calibration sequences), or when no tip electrode was found in it. A camera that moved, a lighting change that floods the background subtraction, or a catheter
 leaving the view move these numbers far from where the training data put them.
 
 Everything a run needs is one JSON file, RUN/calibration.json, written by `cforce.evaluate` (and by
@@ -178,17 +178,29 @@ def ood_features(example: Mapping[str, np.ndarray]) -> np.ndarray:
   return np.concatenate(parts, axis=1)
 
 
-def fit_ood(train: Sequence[np.ndarray], calibration: Sequence[np.ndarray]) -> dict[str, Any]:
-  """The OOD model: mean and shrunk inverse covariance of the training frames' (T_i, D) features,
-  and the flag threshold from the calibration frames (see module doc)."""
+def _ood_model(x: np.ndarray) -> dict[str, np.ndarray]:
   from sklearn import covariance  # pylint: disable=g-import-not-at-top
-  x = np.concatenate([np.asarray(f, np.float64) for f in train])
   scale = x.std(0)
   scale[scale == 0] = 1.0
   lw = covariance.LedoitWolf().fit(x / scale)
-  model = {'mean': lw.location_ * scale, 'scale': scale, 'precision': lw.precision_}
-  cal = np.concatenate([np.asarray(f, np.float64) for f in calibration]) if calibration else x
-  model['threshold'] = float(np.quantile(ood_score(model, cal), OOD_QUANTILE))
+  return {'mean': lw.location_ * scale, 'scale': scale, 'precision': lw.precision_}
+
+
+def fit_ood(train: Sequence[np.ndarray], calibration: Sequence[np.ndarray]) -> dict[str, Any]:
+  """The OOD model: mean and shrunk inverse covariance of the training frames' (T_i, D) features,
+  and the flag threshold (see module doc).
+
+  The threshold must hold for a new sequence of the same rig, whose frames are not exchangeable with
+  the training frames: it is the OOD_QUANTILE quantile of held-out scores, those of every training
+  sequence under the model fitted without it and those of the calibration sequences."""
+  x = np.concatenate([np.asarray(f, np.float64) for f in train])
+  model = _ood_model(x)
+  held = [ood_score(model, np.asarray(f, np.float64)) for f in calibration]
+  if len(train) >= 3:
+    for i in range(len(train)):
+      rest = np.concatenate([np.asarray(f, np.float64) for j, f in enumerate(train) if j != i])
+      held.append(ood_score(_ood_model(rest), np.asarray(train[i], np.float64)))
+  model['threshold'] = float(np.quantile(np.concatenate(held) if held else ood_score(model, x), OOD_QUANTILE))
   return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in model.items()}
 
 

@@ -195,6 +195,30 @@ def test_streamed_intervals_and_scores_equal_evaluate(recordings, runs, tmp_path
   assert {r['flag'] for r in got} <= {'', *streaming.FLAGS}
 
 
+def test_a_knocked_camera_is_flagged_unlike_training(recordings, runs):
+  """Frames shifted by a fifth of the image from the middle of a recording on: the score rises far
+  above the recording's own first frames, and the stream flags them."""
+  import cv2  # pylint: disable=g-import-not-at-top
+  from cforce.data import recording as recording_lib  # pylint: disable=g-import-not-at-top
+  run, metrics = runs['lstm_mfn']
+  loaded = streaming.load_run(run, 'latest')
+  rec = recording_lib.load_recording(recordings / 'raw' / metrics['sequences'][0])
+  h, w = rec.frames.shape[1:3]
+  half = len(rec.frames) // 2
+  shift = np.float32([[1, 0, 0.2 * w], [0, 1, 0.1 * h]])
+  frames = [f if t < half else cv2.warpAffine(f, shift, (w, h), borderMode=cv2.BORDER_REPLICATE)
+            for t, f in enumerate(rec.frames)]
+  state = streaming.init(loaded, frames[0], rec.meta, background=rec.background, name=rec.name)
+  scores, flags = [], []
+  for f in frames:
+    state, force = streaming.step(loaded, state, f)
+    a = streaming.assess(loaded, state, force)
+    scores.append(np.inf if a.flag == 'tip_not_found' else a.ood)
+    flags.append(a.flag)
+  assert min(scores[half + 1:]) > max(scores[1:half]), scores
+  assert all(flags[half + 1:]) and not any(flags[1:half]), flags
+
+
 def test_a_run_without_calibration_sequences_streams_without_intervals(recordings, runs, tmp_path, capsys):
   run, metrics = runs['gru_concat']
   assert 'interval' not in metrics
