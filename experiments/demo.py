@@ -2,10 +2,11 @@
 
   python -m cforce.train --config experiments/demo.py --workdir runs/demo
 
-simulates 24 short sequences of the 'small' preset into data/raw/demo, prepares them at 32 px (TV-L1 at
+simulates 40 short sequences of the 'small' preset into data/raw/demo, prepares them at 32 px (TV-L1 at
 a quarter of the frame resolution), caches the features of a frozen, narrow ResNet18 (random init, no
 weights to download), trains a scaled-down lstm_mfn and evaluates the best checkpoint on the 2 longest
-+ 2 shortest sequences (runs/demo/eval/), beside the median and ridge baselines.
++ 2 shortest sequences (runs/demo/eval/), beside the median and ridge baselines, with a calibrated
+interval around every estimate (cforce.calibration). About 4 minutes on a 2-core CPU.
 
 The sizes, inputs and schedule are `cforce.configs.small('lstm_mfn')`. What differs from Table III,
 and why (measured on 48 simulated sequences, 4-fold CV; see README):
@@ -24,8 +25,9 @@ and why (measured on 48 simulated sequences, 4-fold CV; see README):
     by heart;
   * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, instead of
     40 epochs (120 steps) at a constant rate: that many steps is what it takes to fit.
-On six simulator seeds (51, 52, 71, 72, 81, 82; README, "What the demo learns") it reaches 1.13–1.89×
-the true-configuration oracle (mean 1.47×), 0.49–1.25× the ridge baseline and 0.23–0.68× the median.
+On two simulator seeds it was not developed on (91, 92; README, "What the demo learns") it reaches
+0.97× and 1.58× the true-configuration oracle, 0.65× and 0.76× the ridge baseline and 0.39× and 0.29×
+the median. 40 sequences rather than 24: with 24, six seeds gave 1.13–1.89× the oracle (mean 1.47×).
 """
 
 from cforce import configs
