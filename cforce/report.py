@@ -475,10 +475,25 @@ def _calibration_section(nets, results, level: float, args) -> list[str]:
       f'test sequences. The band in the force figures below is the nominal {100 * level:.0f} % interval. '
       '"width / constant band" divides the mean width by the narrowest constant-width band that covers '
       'as many test frames: under 1, the interval is narrower where the estimate is surer. "flagged": '
-      'test frames whose out-of-distribution score is above the threshold set on the validation frames.',
+      'test frames whose out-of-distribution score is above its threshold (set on held-out sequences; '
+      'the score reads the geometry alone, so it is the same for every network).',
       '',
       calibration_table([(n, results[n]['folds']) for n in nets]),
+      *_calibration_reading(nets, results, level),
   ]
+
+
+def _calibration_reading(nets, results, level: float) -> list[str]:
+  key = str(float(level))
+  cover = {a: [np.mean([m['interval']['coverage'][a][key]['coverage'] for m in results[n]['folds']
+                        if m.get('interval')]) for n in nets] for a in AXES}
+  ratio = [np.mean([m['interval']['coverage'][a][key]['mean_width'] / m['interval']['coverage'][a][key]['constant_width']
+                    for m in results[n]['folds'] if m.get('interval')]) for n in nets for a in AXES]
+  lo = min(min(v) for v in cover.values())
+  hi = max(max(v) for v in cover.values())
+  return [f'At the nominal {100 * level:.0f} %, the networks\' intervals cover {100 * lo:.1f}–{100 * hi:.1f} % of '
+          f'the test frames (mean over folds, per axis); the width is {min(ratio):.2f}–{max(ratio):.2f}× the '
+          'narrowest constant band with the same coverage.', '']
 
 
 def _pretrain_commands(args) -> list[str]:
