@@ -180,6 +180,8 @@ def _flags() -> flags.FlagValues:
   flags.DEFINE_string('meta', None, 'meta.json with tissue_angle_deg and mm_per_px (video/camera)', flag_values=fv)
   flags.DEFINE_float('tissue_angle', None, 'tissue_angle_deg (video/camera)', flag_values=fv)
   flags.DEFINE_float('mm_per_px', None, 'mm_per_px (video/camera)', flag_values=fv)
+  flags.DEFINE_string('name', 'live', "what seeds ViBe's randomness (video/camera); a recording's folder name "
+                      'reproduces what prepare computed for it', flag_values=fv)
   flags.DEFINE_string('background', None, 'the empty scene as an image file (video/camera)', flag_values=fv)
   flags.DEFINE_integer('background_frames', 0, 'take the median of the first N frames, the scene before the '
                        'catheter enters, as the empty scene (video/camera); they are not estimated', flag_values=fv)
@@ -215,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                         'background.png')
     name, meta, background, frames = _recording_frames(pathlib.Path(args.recording))
   else:
-    name, meta = 'live', _meta_from_args(args)
+    name, meta = args.name, _meta_from_args(args)
     frames = _capture_frames(args.video if args.video else args.camera,
                              args.video if args.video else f'camera {args.camera}')
     background, frames = _plate(args, frames)
