@@ -11,6 +11,8 @@ The run directory DIR holds everything the run writes:
   DIR/metrics.jsonl        one JSON object per epoch: epoch, step, train_loss, val_mae, val_rmse, ...
   DIR/tensorboard/         the same scalars as TensorBoard event files
   DIR/eval/                the test-split evaluation when training ends (cforce.evaluate)
+  DIR/calibration.json     the interval and out-of-distribution models of that evaluation
+                           (cforce.calibration; cforce.stream reads it)
 
 Running the same command again resumes from the latest checkpoint: same step, same parameters, and the
 same batches from there on (an epoch's batch order is a pure function of (seed, epoch)). A NaN or
@@ -24,6 +26,9 @@ on resume, and only with `--allow_changes`. An epoch's metrics line is written b
 a resumed run drops lines after the checkpoint it resumes from, so the log never loses or repeats an
 epoch. A second `cforce.train` on the same run directory while one runs is refused (`cforce.lock`).
 
+`--config.train.init_from=RUN` starts from another run's parameters (fine-tuning it on new recordings;
+train.init_stats says whose standardisation statistics); otherwise it is a normal run.
+
 `--folds` trains every cross-validation fold (data.split='kfold') in DIR/fold<k> and reports the mean ±
 std of the test metrics in DIR/cv.json.
 
@@ -34,7 +39,8 @@ Devices and processes (cforce.parallel): a run is data-parallel over every devic
 same command on the same DIR, which must be on a shared file system. Each process builds only its
 own rows of every batch. Process 0 holds the lock and writes the config, the log and TensorBoard.
 All of them write the Orbax checkpoints together, and resume from them together. The test-split
-evaluation then runs in one process: `python -m cforce.evaluate --workdir DIR`.
+evaluation then runs in one process: `python -m cforce.evaluate --workdir DIR`. A process waits
+`--join_timeout` seconds for the others to join, then stops with one line.
 """
 
 from __future__ import annotations
