@@ -12,7 +12,10 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   data.sim_preset, data.sim_num_sequences (0 = the preset's), data.sim_seed
   data.image_size [px], data.flow_stack (L flow fields stacked per input), data.flow_scale (TV-L1
                            resolution factor at prepare time; 1.0 = full frames as the paper),
-                           data.tvl1 (cforce.preprocess.tvl1.tvl1_flow keyword overrides; {} = paper)
+                           data.tvl1 (cforce.preprocess.tvl1.tvl1_flow keyword overrides; {} = paper),
+                           data.links (the links stage's catheter: windows_mm, the straight stretches
+                           of its two long links in mm behind the electrode's centre, and
+                           electrode_length_mm; {} = the simulated catheter's)
   data.split 'paper' | 'kfold', data.paper_test_each (4 longest + 4 shortest), data.num_folds,
   data.fold, data.val_fraction, data.pad_multiple [steps], data.bucket_batches,
   data.train_sequences     > 0: train on that many of the training split's sequences (learning curves)
@@ -67,6 +70,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.flow_stack = 10
   c.data.flow_scale = 1.0
   c.data.tvl1 = ml_collections.ConfigDict()  # TV-L1 overrides at prepare time ({} = Table II)
+  c.data.links = ml_collections.ConfigDict()  # the links reading's catheter ({} = the simulated one)
   c.data.split = 'paper'
   c.data.paper_test_each = 4
   c.data.num_folds = 5

@@ -127,8 +127,11 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
     sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset)
   print(f'cforce: preparing {raw} into {out} (image size {data_cfg.image_size})', file=sys.stderr,
         flush=True)
+  links = data_cfg.get('links', {})
   prepare_lib.prepare(raw, out, image_size=data_cfg.image_size, flow_stack=data_cfg.flow_stack,
-                  flow_scale=data_cfg.flow_scale, tvl1_params=dict(data_cfg.get('tvl1', {})))
+                      flow_scale=data_cfg.flow_scale, tvl1_params=dict(data_cfg.get('tvl1', {})),
+                      stage_params={'links': links.to_dict() if hasattr(links, 'to_dict') else dict(links)}
+                      if links else None)
   return out
 
 

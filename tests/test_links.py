@@ -148,3 +148,27 @@ def test_simulated_frames_against_the_true_joint_chain(tmp_path):
   assert found.mean(axis=0).min() >= 0.9
   median = np.nanmedian(errors, axis=0)
   assert median[0] < 0.3 and median[1] < 0.05 and median[2] < 0.05, median
+
+
+def test_the_stage_reads_the_catheter_its_parameters_name():
+  """params['links'] sets the reader's windows (another catheter's links); the stage then reads what
+  links.read reads with them, and a wrong count or an unknown key is one ConfigError."""
+  import types  # pylint: disable=g-import-not-at-top
+  from cforce.errors import ConfigError  # pylint: disable=g-import-not-at-top
+  from cforce.preprocess import stages  # pylint: disable=g-import-not-at-top
+  tissue = -20.0
+  frame, _ = _draw((200, 260), 10.0, (6.0, 4.0, 2.0), np.random.default_rng(0))
+  tip = tip_angle.tip_angle(frame, tissue, SCALE)
+  windows = ((6.0, 10.5), (17.0, 21.0))
+  ctx = types.SimpleNamespace(meta={'tissue_angle_deg': tissue, 'mm_per_px': SCALE},
+                              params={'links': {'windows_mm': [list(w) for w in windows]}})
+  _, out = stages._links_step(stages._links_init(ctx), {'tip': tip, 'frame': frame})  # pylint: disable=protected-access
+  want, _ = links.read(frame, np.asarray(tip.centroid_xy), float(tip.axis_deg), True, tissue, SCALE,
+                       windows_mm=windows)
+  default, _ = _read(frame, tissue)
+  np.testing.assert_allclose(out['links'][:-1], want, rtol=1e-6)
+  assert not np.allclose(want, default, rtol=0, atol=1e-9)  # the windows were used
+  for bad, match in (({'windows_mm': [[6.0, 10.0]]}, '2 windows'), ({'window': 1}, 'unknown parameter')):
+    ctx.params = {'links': bad}
+    with pytest.raises(ConfigError, match=match):
+      stages._links_init(ctx)  # pylint: disable=protected-access

@@ -250,14 +250,31 @@ def _tip_finish(stacked):
   return {**stacked, 'angle': angle}
 
 
+LINKS_PARAMS = ('windows_mm', 'electrode_length_mm')
+
+
 def _links_init(ctx: Context):
-  return {'tissue': float(ctx.meta['tissue_angle_deg']), 'scale': float(ctx.meta['mm_per_px']), 'last': None}
+  """The reading's catheter (params['links']: `windows_mm`, the straight stretches of its long links in
+  mm behind the electrode's centre, as many as `links.WINDOWS_MM`, whose count fixes the feature's
+  width; `electrode_length_mm`); the simulated catheter's when not given."""
+  given = dict(ctx.params.get('links', {}))
+  unknown = sorted(set(given) - set(LINKS_PARAMS))
+  if unknown:
+    raise ConfigError(f"links: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(LINKS_PARAMS)}")
+  windows = tuple(tuple(float(v) for v in w) for w in given.get('windows_mm', links.WINDOWS_MM))
+  if len(windows) != len(links.WINDOWS_MM) or not all(len(w) == 2 and 0 < w[0] < w[1] for w in windows):
+    raise ConfigError(f'links.windows_mm: {len(links.WINDOWS_MM)} windows (start, end) with 0 < start < end '
+                      f'mm behind the electrode, got {given.get("windows_mm")}')
+  return {'tissue': float(ctx.meta['tissue_angle_deg']), 'scale': float(ctx.meta['mm_per_px']), 'last': None,
+          'windows': windows,
+          'electrode_mm': float(given.get('electrode_length_mm', links.ELECTRODE_LENGTH_MM))}
 
 
 def _links_step(state, inputs):
   tip, frame = inputs['tip'], inputs['frame']
   values, ok = links.read(frame, np.asarray(tip.centroid_xy, np.float64), float(tip.axis_deg), bool(tip.valid),
-                          state['tissue'], state['scale'])
+                          state['tissue'], state['scale'], windows_mm=state['windows'],
+                          electrode_length_mm=state['electrode_mm'])
   filled, last = links.carry_forward(values, ok, state['last'])
   out = np.concatenate([filled, [math.radians(state['tissue'])]]).astype(np.float32)
   return {**state, 'last': last}, {'links': out, 'links_ok': np.concatenate([ok, [True]])}
