@@ -32,6 +32,7 @@ import ml_collections
 import numpy as np
 
 from cforce import baselines
+from cforce import calibration
 from cforce import checkpoint as ckpt_lib
 from cforce import cli
 from cforce import losses
@@ -86,6 +87,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('optim.schedule', c.optim.schedule, SCHEDULES),
       ('data.split', d.split, SPLITS),
       ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
+      ('interval.method', c.interval.method, calibration.METHODS + ('off',)),
   ]
   if m.backbone.variant_flow:
     choices.append(('model.backbone.variant_flow', m.backbone.variant_flow, resnet.VARIANTS))
@@ -100,6 +102,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('train.keep_checkpoints', c.train.keep_checkpoints >= 1, '≥ 1'),
       ('loss.alpha', math.isfinite(c.loss.alpha) and c.loss.alpha >= 0, 'a finite number ≥ 0'),
       ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
+      ('interval.level', 0 < c.interval.level < 1, 'in (0, 1), a coverage such as 0.9'),
       ('train.window', not (c.model.geometry_history and c.train.window > 0),
        '0 with model.geometry_history (the history is relative to a sequence\'s first frame, which a '
        'random window cuts off)'),

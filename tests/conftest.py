@@ -14,6 +14,18 @@ os.environ.update({'CFORCE_JAX_CACHE': _CACHE, 'JAX_COMPILATION_CACHE_DIR': _CAC
                    'JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS': '0.5'})
 
 
+# The files that take longest (minutes with nothing compiled yet) go to the workers first, so no worker
+# is left with one of them at the end while the other idles.
+SLOW_FIRST = ('test_parallel.py', 'test_stream.py', 'test_report.py', 'test_learning.py', 'test_train.py',
+              'test_pretrain.py', 'test_faults.py', 'test_convert.py', 'test_evaluate.py', 'test_sweep.py',
+              'test_references.py', 'test_prepare.py')
+
+
+def pytest_collection_modifyitems(items):
+  rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: file order kept
+
+
 @pytest.fixture(scope='session')
 def simulated_small(tmp_path_factory):
   """5 simulated 'small' recordings (seed 4) in ROOT/raw, with truth, prepared at 16 px (flow stack 2,
