@@ -10,6 +10,10 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            (built on demand: simulate into raw_dir when it holds no recordings,
                            then `cforce.prepare.prepare(raw_dir, dir, ...)`)
   data.sim_preset, data.sim_num_sequences (0 = the preset's), data.sim_seed
+  data.sim_rig             the simulated rig (cforce.data.sim.rig.NAMED: 'nominal', a render shift
+                           such as 'lighting', a mechanics shift such as 'stiff'); data.sim_randomize
+                           draws a rig per sequence instead (domain randomisation). Either joins the
+                           default folder names (…-rig<name>, …-randomized)
   data.image_size [px], data.flow_stack (L flow fields stacked per input), data.flow_scale (TV-L1
                            resolution factor at prepare time; 1.0 = full frames as the paper),
                            data.tvl1 (cforce.preprocess.tvl1.tvl1_flow keyword overrides; {} = paper),
@@ -66,6 +70,8 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.sim_preset = 'paper'
   c.data.sim_num_sequences = 0
   c.data.sim_seed = 0
+  c.data.sim_rig = 'nominal'
+  c.data.sim_randomize = False
   c.data.image_size = 224
   c.data.flow_stack = 10
   c.data.flow_scale = 1.0

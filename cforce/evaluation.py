@@ -74,19 +74,22 @@ def ground_truth(data: experiment.Data) -> list[dict[str, np.ndarray]] | None:
   return out
 
 
-def baseline_predictions(data: experiment.Data, indices: Sequence[int]) -> list[dict[str, np.ndarray]]:
-  """{'median', 'ridge'} (T_i, 2) force of each sequence in `indices`, both fitted on the run's training
-  split (cforce.baselines), and where the recordings have ground truth {'oracle', 'noise_floor'}
-  too."""
+def baseline_predictions(data: experiment.Data, indices: Sequence[int],
+                         target: experiment.Data | None = None) -> list[dict[str, np.ndarray]]:
+  """{'median', 'ridge'} (T_i, 2) force of each sequence in `indices` of `target` (default: `data`),
+  both fitted on the training split of `data`, the run's (cforce.baselines), and where the recordings
+  of both have ground truth {'oracle', 'noise_floor'} too."""
+  target = data if target is None else target
   fitted = baselines_lib.Baselines.fit([data.examples[i] for i in data.split.train])
-  preds = [fitted.predict(data.examples[i]) for i in indices]
+  preds = [fitted.predict(target.examples[i]) for i in indices]
   truth = ground_truth(data)
-  if truth is not None:
+  target_truth = truth if target is data else ground_truth(target)
+  if truth is not None and target_truth is not None:
     oracle = baselines_lib.Oracle.fit([data.examples[i] for i in data.split.train],
                                       [truth[i] for i in data.split.train])
     for p, i in zip(preds, indices):
-      p['oracle'] = oracle.predict(data.examples[i], truth[i])
-      p['noise_floor'] = np.asarray(truth[i]['force_true'], np.float64)
+      p['oracle'] = oracle.predict(target.examples[i], target_truth[i])
+      p['noise_floor'] = np.asarray(target_truth[i]['force_true'], np.float64)
   return preds
 
 
@@ -116,14 +119,20 @@ def calibrate(data: experiment.Data, config, predict_fn, variables, step: int,
 
 
 def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',
-             data: experiment.Data | None = None) -> dict:
-  """Evaluates a run on one split and writes DIR/eval/ (see module doc).
+             data: experiment.Data | None = None, on: str | os.PathLike | None = None,
+             out: str | os.PathLike | None = None) -> dict:
+  """Evaluates a run on one split, or on recordings it never saw, and writes DIR/eval/ (see module doc).
 
   Args:
     workdir: the run directory of `cforce.train`.
     checkpoint: 'best', 'latest' or a step number.
-    split: 'test', 'val' or 'train' (of the run's own split).
+    split: 'test', 'val' or 'train' (of the run's own split); ignored with `on`.
     data: the run's data when the caller already has it loaded (train does).
+    on: a folder of recordings to evaluate on instead, every sequence of it (another rig's, another
+      session's), prepared as the run's data were (`experiment.external_data`); the baselines are
+      still fitted on the run's training split, the interval still calibrated on its validation
+      split: this is how the run, as trained, does there. split is then 'external'.
+    out: the output folder; default DIR/eval, or DIR/eval-<name of `on`> with `on`.
 
   Returns:
     The metrics dict written to metrics.json (with 'files': the written paths).
@@ -131,30 +140,36 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   workdir = pathlib.Path(workdir)
   config = ckpt_lib.load_config(workdir)
   data = data or experiment.load_data(config)
-  indices = list(data.split.get(split))
+  target = data
+  if on is not None:
+    target = experiment.external_data(config, on)
+    split = 'external'
+  indices = list(target.split.get('test' if on is not None else split))
   if not indices:
     raise ConfigError(f'{workdir}: the {split} split of this run is empty')
   model = experiment.build_model(config)
-  _, first = experiment.batches_of(data, indices[:1], config)
+  _, first = experiment.batches_of(target, indices[:1], config)
   variables, step = experiment.restore_variables(workdir, config, model, next(first), checkpoint)
   predict_fn = jax.jit(experiment.make_predict(model, config))
-  preds = experiment.predict_sequences(predict_fn, variables, data, indices, config)
-  target = [data.examples[i]['force'] for i in indices]
-  result = metrics_lib.error_metrics(np.concatenate(preds), np.concatenate(target))
-  names = [data.examples[i]['name'] for i in indices]
+  preds = experiment.predict_sequences(predict_fn, variables, target, indices, config)
+  forces = [target.examples[i]['force'] for i in indices]
+  result = metrics_lib.error_metrics(np.concatenate(preds), np.concatenate(forces))
+  names = [target.examples[i]['name'] for i in indices]
   result.update(split=split, checkpoint=str(checkpoint), step=int(step), network=config.model.name,
                 sequences=names)
-  base_preds = baseline_predictions(data, indices)
+  if on is not None:
+    result['data'] = str(pathlib.Path(on).absolute())
+  base_preds = baseline_predictions(data, indices, target)
   columns = [b for b in BASELINES + OPTIONAL + REFERENCES if b in base_preds[0]]
   result['baselines'] = {}
   for b in columns:
-    m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(target))
+    m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(forces))
     result['baselines'][b] = {k: m[k] for k in ('mae', 'mse', 'rmse', 'mae_pct_range', 'x', 'z')}
   result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in columns}
   cal = calibrate(data, config, predict_fn, variables, step, checkpoint)
   intervals = cal['intervals']
   level = cal['level']
-  ood = [calibration_lib.ood_score(cal['ood'], calibration_lib.ood_features(data.examples[i])) for i in indices]
+  ood = [calibration_lib.ood_score(cal['ood'], calibration_lib.ood_features(target.examples[i])) for i in indices]
   bands = [calibration_lib.interval(intervals, p, d, level) for p, d in zip(preds, ood)] if intervals else None
   result['ood'] = {'threshold': cal['ood']['threshold'],
                    'flagged_fraction': float(np.mean(np.concatenate(ood) > cal['ood']['threshold']))}
@@ -162,11 +177,12 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     result['interval'] = {
         'method': intervals['method'], 'level': level, 'calibration_sequences': cal['calibration_sequences'],
         'in_sample': split == 'val',  # calibrated on the very frames it is measured on
-        'coverage': calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(target),
+        'coverage': calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(forces),
                                              np.concatenate(ood), sorted({*calibration_lib.LEVELS, level}))}
 
-  final = workdir / 'eval'
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix='.eval-', dir=workdir))
+  final = pathlib.Path(out) if out else workdir / ('eval' if on is None else f'eval-{pathlib.Path(on).name}')
+  final.parent.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix='.eval-', dir=final.parent))
   tmp.chmod(0o755)
   try:
     with open(tmp / 'predictions.csv', 'w', newline='') as f:
@@ -174,7 +190,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
       w.writerow(CSV_HEADER + tuple(f'f{a}_{b}' for b in columns[len(BASELINES):] for a in 'xz') +
                  (INTERVAL_COLUMNS if bands else ()) + ('ood',))
       for k, (i, p, bp) in enumerate(zip(indices, preds, base_preds)):
-        e = data.examples[i]
+        e = target.examples[i]
         for t in range(len(p)):
           values = [e['force'][t, 0], e['force'][t, 1], p[t, 0], p[t, 1],
                     *(bp[b][t, a] for b in columns for a in (0, 1))]
@@ -186,21 +202,21 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     lengths = [len(p) for p in preds]
     figures = []
     for tag, k in (('longest', int(np.argmax(lengths))), ('shortest', int(np.argmin(lengths)))):
-      e = data.examples[indices[k]]
+      e = target.examples[indices[k]]
       plots.force_over_time(tmp / f'force_{tag}.png', np.asarray(e['frame_times']), e['force'], preds[k],
                             f'{config.model.name}: {tag} {split} sequence {e["name"]} ({lengths[k]} frames)',
                             baselines={b: base_preds[k][b] for b in BASELINES + REFERENCES[:1] if b in base_preds[k]},
                             band=(bands[k], level) if bands else None)
       figures.append(final / f'force_{tag}.png')
     if intervals:
-      grid = calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(target),
+      grid = calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(forces),
                                       np.concatenate(ood), FIGURE_LEVELS)
       plots.calibration(tmp / 'calibration.png', FIGURE_LEVELS,
                         {a: [grid[a][str(float(lv))]['coverage'] for lv in FIGURE_LEVELS] for a in 'xz'},
                         f'{config.model.name}: {intervals["method"]} intervals on {split} '
                         f'({len(cal["calibration_sequences"])} calibration sequences)')
       figures.append(final / 'calibration.png')
-    plots.error_histogram(tmp / 'error_histogram.png', np.concatenate(preds) - np.concatenate(target))
+    plots.error_histogram(tmp / 'error_histogram.png', np.concatenate(preds) - np.concatenate(forces))
     figures.append(final / 'error_histogram.png')
     result['files'] = {'metrics': str(final / 'metrics.json'),
                        'predictions': str(final / 'predictions.csv'),

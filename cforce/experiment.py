@@ -66,6 +66,8 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   c = ml_collections.ConfigDict(config.to_dict())
   d = c.data
   tag = f'{d.sim_preset}-seed{d.sim_seed}' + (f'-n{d.sim_num_sequences}' if d.sim_num_sequences else '')
+  rig, randomize = d.get('sim_rig', 'nominal'), bool(d.get('sim_randomize', False))  # runs from before rigs
+  tag += ('-randomized' if randomize else '') + (f'-rig{rig}' if rig != 'nominal' else '')
   if not d.raw_dir:
     d.raw_dir = os.path.join('data', 'raw', tag)
   if not d.dir:
@@ -87,6 +89,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('optim.schedule', c.optim.schedule, SCHEDULES),
       ('data.split', d.split, SPLITS),
       ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
+      ('data.sim_rig', rig, tuple(sim.rig.NAMED)),
       ('interval.method', c.interval.method, calibration.METHODS + ('off',)),
   ]
   if m.backbone.variant_flow:
@@ -103,6 +106,8 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('loss.alpha', math.isfinite(c.loss.alpha) and c.loss.alpha >= 0, 'a finite number ≥ 0'),
       ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
       ('interval.level', 0 < c.interval.level < 1, 'in (0, 1), a coverage such as 0.9'),
+      ('data.sim_randomize', not (randomize and rig != 'nominal'),
+       f"False with data.sim_rig={rig!r} (randomizing draws every sequence's rig)"),
       ('train.window', not (c.model.geometry_history and c.train.window > 0),
        '0 with model.geometry_history (the history is relative to a sequence\'s first frame, which a '
        'random window cuts off)'),
@@ -125,9 +130,11 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
     return out
   raw = pathlib.Path(data_cfg.raw_dir)
   if not (raw.is_dir() and recording.list_recordings(raw)):
+    rig, randomize = data_cfg.get('sim_rig', 'nominal'), bool(data_cfg.get('sim_randomize', False))
     print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
-          f'(seed {data_cfg.sim_seed}) there', file=sys.stderr, flush=True)
-    sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset)
+          f'(seed {data_cfg.sim_seed}, {"randomized" if randomize else rig} rig) there', file=sys.stderr, flush=True)
+    sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset,
+                         rig=rig, randomize=randomize)
   print(f'cforce: preparing {raw} into {out} (image size {data_cfg.image_size})', file=sys.stderr,
         flush=True)
   links = data_cfg.get('links', {})
@@ -156,8 +163,12 @@ class Data:
     return [int(e['length']) for e in self.examples]
 
 
-def load_data(config: ml_collections.ConfigDict) -> Data:
-  """Reads (building if needed) the dataset, splits it and, for a frozen backbone, its features."""
+def load_data(config: ml_collections.ConfigDict, *, all_test: bool = False) -> Data:
+  """Reads (building if needed) the dataset, splits it and, for a frozen backbone, its features.
+
+  all_test: every sequence in the test split (no training or validation sequences): data a trained
+  run is only evaluated on (`external_data`).
+  """
   data_dir = ensure_dataset(config.data)
   examples = dataset.read_all(data_dir)
   info = dataset.dataset_info(data_dir)
@@ -165,7 +176,8 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
     if field in info and int(info[field]) != int(config.data[field]):
       raise ConfigError(f'data.{field}: {config.data[field]}, but the dataset at {data_dir} was prepared with '
                         f'{info[field]}; prepare it again or point data.dir elsewhere')
-  split = pipeline.make_split(examples, config.data, config.seed)
+  split = (pipeline.Split((), (), tuple(range(len(examples)))) if all_test
+           else pipeline.make_split(examples, config.data, config.seed))
   mods = tuple(config.model.modalities)
   geometry, links = bool(config.model.use_geometry), bool(config.model.use_links)
   if config.model.backbone.frozen:
@@ -183,6 +195,27 @@ def load_data(config: ml_collections.ConfigDict) -> Data:
                                     links=links)
 
   return Data(examples, split, examples, prepare, info)
+
+
+def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
+                  prepared_dir: str | os.PathLike | None = None) -> Data:
+  """Recordings a run did not see (another rig's, another session's), prepared as the run's data were
+  and all in the test split.
+
+  Args:
+    config: the run's (resolved) config; its image size, flow settings and stage parameters apply.
+    raw_dir: a folder of recordings (cforce.data.recording format).
+    prepared_dir: where the prepared dataset goes; default `<raw_dir>-prepared-s<image_size>` beside it.
+  """
+  raw = pathlib.Path(raw_dir).absolute()
+  if not (raw.is_dir() and recording.list_recordings(raw)):
+    raise ConfigError(f'{raw}: no recordings there (folders with {recording.META})')
+  c = ml_collections.ConfigDict(config.to_dict())
+  c.data.raw_dir = str(raw)
+  c.data.dir = str(pathlib.Path(prepared_dir).absolute() if prepared_dir else
+                   raw.parent / f'{raw.name}-prepared-s{c.data.image_size}')
+  c.data.features_dir = os.path.join(c.data.dir, 'features')
+  return load_data(c, all_test=True)
 
 
 def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:

@@ -456,13 +456,39 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
       '',
   ]
   page = out / 'results.md'
-  atomic_write_text(page, '\n'.join(lines))
+  kept = read_section(page, ROBUSTNESS_BEGIN, ROBUSTNESS_END)  # tools/robustness.py's, from other runs
+  atomic_write_text(page, '\n'.join(lines) + (f'\n{ROBUSTNESS_BEGIN}\n{kept}{ROBUSTNESS_END}\n' if kept else ''))
   summary = {'seed': args.seed, 'best': best, 'mean_mae': mean_mae, 'baselines': base_mae,
              'comparisons': [{'a': a, 'b': b, **r} for a, b, r in comparisons],
              'curve': curve, 'paper': paper,
              'cv': {n: results[n]['cv'] for n in nets}}
   atomic_write_text(out / 'results.json', to_json(summary, indent=2) + '\n')
   return page
+
+
+ROBUSTNESS_BEGIN = '<!-- robustness: written by tools/robustness.py -->'
+ROBUSTNESS_END = '<!-- /robustness -->'
+
+
+def read_section(page: pathlib.Path, begin: str, end: str) -> str:
+  """The text between the markers `begin` and `end` of `page` ('' when either is missing)."""
+  text = page.read_text() if page.exists() else ''
+  if begin not in text or end not in text.split(begin, 1)[1]:
+    return ''
+  return text.split(begin, 1)[1].split(end, 1)[0].lstrip('\n')
+
+
+def write_section(page: pathlib.Path, begin: str, end: str, section: str) -> None:
+  """Replaces the text between the markers of `page` with `section` (appended with its markers when
+  the page has none); the rest of the page stays as it is."""
+  text = page.read_text() if page.exists() else ''
+  block = f'{begin}\n{section.rstrip()}\n{end}'
+  if begin in text and end in text.split(begin, 1)[1]:
+    head, rest = text.split(begin, 1)
+    text = head + block + rest.split(end, 1)[1]
+  else:
+    text = text.rstrip('\n') + ('\n\n' if text else '') + block + '\n'
+  atomic_write_text(page, text)
 
 
 def _calibration_section(nets, results, level: float, args) -> list[str]:

@@ -306,3 +306,24 @@ def test_annotated_video_and_plot(recordings, runs, tmp_path, monkeypatch, capsy
   line = plt.gcf().axes[0].lines[1]
   np.testing.assert_allclose(line.get_ydata()[-1], -0.1)
   plt.close('all')
+
+
+def test_evaluating_on_other_recordings_matches_the_same_sequences_as_a_split(recordings, runs, tmp_path):
+  """`cforce.evaluate --data DIR`: the run's test recordings in a folder of their own give the test
+  split's numbers, baselines fitted on the run's training split included, in DIR's own output."""
+  run, metrics = runs['lstm_mfn']
+  lab = tmp_path / 'lab'
+  lab.mkdir()
+  for name in metrics['sequences']:
+    (lab / name).symlink_to(recordings / 'raw' / name, target_is_directory=True)
+  before = (run / 'eval' / 'metrics.json').read_text()
+  m = evaluation.evaluate(run, checkpoint='latest', on=lab)
+  assert m['split'] == 'external' and m['data'] == str(lab)
+  assert sorted(m['sequences']) == sorted(metrics['sequences'])
+  assert m['mae'] == pytest.approx(metrics['mae'], rel=1e-5)
+  for b in ('median', 'ridge', 'oracle', 'noise_floor'):
+    assert m['baselines'][b]['mae'] == pytest.approx(metrics['baselines'][b]['mae'], rel=1e-5)
+  assert (run / 'eval-lab' / 'metrics.json').is_file() and (run / 'eval-lab' / 'predictions.csv').is_file()
+  assert (run / 'eval' / 'metrics.json').read_text() == before
+  with pytest.raises(stream.ConfigError, match="no recordings"):
+    evaluation.evaluate(run, checkpoint='latest', on=tmp_path / 'empty')

@@ -51,12 +51,13 @@ def _names(examples: Sequence[Mapping]) -> list[str]:
 
 
 def paper_test_indices(lengths: Sequence[int], names: Sequence[str], each: int = 4) -> list[int]:
-  """The `each` longest and `each` shortest sequences (ties by name), as sorted indices."""
+  """The `each` longest and `each` shortest sequences (ties by name), as sorted indices; none for
+  each = 0 (a run that is only evaluated on other recordings, `cforce.evaluate --data`)."""
   n = len(lengths)
   if n < 2 * each + 2:
     raise ConfigError(f'data.split=paper needs at least {2 * each + 2} sequences, the dataset has {n}')
   order = sorted(range(n), key=lambda i: (lengths[i], names[i]))
-  return sorted(order[:each] + order[-each:])
+  return sorted(order[:each] + order[n - each:])
 
 
 def kfold_assignment(examples: Sequence[Mapping], num_folds: int, seed: int) -> np.ndarray:

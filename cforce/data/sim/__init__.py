@@ -35,6 +35,7 @@ import numpy as np
 from cforce.data.sim import mechanics
 from cforce.data.sim import presets
 from cforce.data.sim import render
+from cforce.data.sim import rig as rig_lib
 from cforce.io import atomic_write_text
 
 _MAX_TRIES = 50
@@ -56,11 +57,12 @@ class SimulatedSequence:
     return dataclasses.asdict(self)
 
 
-def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Trajectory) -> bool:
+def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Trajectory,
+           camera: np.ndarray | None = None) -> bool:
   """Rejects set-ups the point-contact model cannot represent or the camera would not see.
 
   The shaft and the first links must clear the phantom (only the tip touches it), and the tip must
-  stay well inside the image.
+  stay well inside the image (of the rig's camera pose `camera`, rig.Rig.camera_matrix).
   """
   seq = draw.mech
   phi = math.radians(seq.tissue_angle_deg)
@@ -85,44 +87,56 @@ def _valid(cath: mechanics.Catheter, draw: presets.Draw, traj: mechanics.Traject
     if np.any(on_slab & (height < _CLEARANCE_MM)):
       return False
     tip_px = render.to_px(tip, s_px)
+    if camera is not None:
+      tip_px = camera[:, :2] @ tip_px + camera[:, 2]
     if not (40 <= tip_px[0] <= render.WIDTH - 40 and 40 <= tip_px[1] <= render.HEIGHT - 40):
       return False
   return True
 
 
-def simulate_physics(rng: np.random.Generator, num_frames: int,
-                     cath: mechanics.Catheter = mechanics.Catheter()
-                     ) -> tuple[presets.Draw, mechanics.Trajectory]:
+def catheter(rig: rig_lib.Rig) -> mechanics.Catheter:
+  """The rig's catheter (mechanics.Catheter with its stiffnesses and section length)."""
+  return dataclasses.replace(mechanics.Catheter(), section_mm=rig.section_mm,
+                             bending_stiffness=rig.bending_stiffness, tendon_stiffness=rig.tendon_stiffness)
+
+
+def simulate_physics(rng: np.random.Generator, num_frames: int, cath: mechanics.Catheter | None = None,
+                     rig: rig_lib.Rig = rig_lib.NOMINAL) -> tuple[presets.Draw, mechanics.Trajectory]:
   """Draws a valid rig set-up and integrates its mechanics (the first half of simulate_sequence)."""
+  cath = catheter(rig) if cath is None else cath
+  camera = rig.camera_matrix(render.WIDTH, render.HEIGHT)
   for _ in range(_MAX_TRIES):
-    draw = presets.draw_sequence(rng, num_frames)
+    draw = presets.draw_sequence(rng, num_frames, rig)
     seq = draw.mech
     n_log = int(math.floor(seq.duration_s * mechanics.LOG_RATE_HZ + 1e-9)) + 1
     noise = rng.normal(0.0, seq.noise_n, (n_log, 2))
     traj = mechanics.simulate_mechanics(cath, seq, noise)
-    if _valid(cath, draw, traj):
+    if _valid(cath, draw, traj, camera):
       return draw, traj
   raise RuntimeError(f"no valid rig set-up in {_MAX_TRIES} draws")
 
 
-def simulate_sequence(rng: np.random.Generator, num_frames: int,
-                      cath: mechanics.Catheter = mechanics.Catheter()) -> SimulatedSequence:
+def simulate_sequence(rng: np.random.Generator, num_frames: int, cath: mechanics.Catheter | None = None,
+                      rig: rig_lib.Rig = rig_lib.NOMINAL) -> SimulatedSequence:
   """Simulates and renders one sequence.
 
   Args:
     rng: the sequence's generator (consumed).
     num_frames: T, frames at 10 Hz.
-    cath: catheter constants.
+    cath: catheter constants; None for the rig's (`catheter(rig)`).
+    rig: camera, lighting, scene, optics, catheter look and mechanics (cforce.data.sim.rig); the
+      nominal rig reproduces the simulator's data from before rigs could vary, byte for byte.
 
   Returns:
     Frames (T, 480, 640, 3) uint8 RGB, frame times, the 100 Hz force log (Fx, Fz) N of the tip on
     the phantom in the phantom frame (see mechanics), metadata, background plate and ground truth.
   """
-  draw, traj = simulate_physics(rng, num_frames, cath)
+  cath = catheter(rig) if cath is None else cath
+  draw, traj = simulate_physics(rng, num_frames, cath, rig)
   seq = draw.mech
   s_px = draw.mm_per_px
   pad = int(math.ceil(4.0 + traj.held_stage_mm / s_px)) + 20  # rows the stage layer rises into view
-  backdrop = render.make_backdrop(rng, s_px)
+  backdrop = render.make_backdrop(rng, s_px, rig)
   stage_rgb, stage_alpha = render.make_stage_layer(rng, s_px, traj.surface_origin, seq.tissue_angle_deg,
                                                    draw.slab_left_mm, pad)
   sheath_rgb, sheath_alpha = render.make_sheath_layer(s_px, seq.exit_xy, seq.shaft_angle_deg)
@@ -134,6 +148,12 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
       drift_hz=rng.uniform(0.03, 0.2),
       drift_phase=rng.uniform(0, 2 * math.pi),
   )
+  if rig != rig_lib.NOMINAL:  # only what the rig changes draws from rng: the nominal stream is untouched
+    scene = dataclasses.replace(
+        scene, gain=scene.gain * rig.exposure, light=render.illumination(rng, rig.gradient),
+        flicker=rig.flicker, camera=rig.camera_matrix(render.WIDTH, render.HEIGHT),
+        blur=(render.motion_kernel(rng, rig.motion_blur_px), rig.defocus_px), noise_sigma=rig.noise_sigma)
+  camera = scene.camera
 
   T = num_frames
   frames = np.empty((T, render.HEIGHT, render.WIDTH, 3), np.uint8)
@@ -151,19 +171,24 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
     if stage not in empty_cache:
       empty_cache.clear()
       empty_cache[stage] = render.compose_empty(scene, stage)
-    cimg = render.render_catheter(joints, seq.shaft_angle_deg, s_px)
+    cimg = render.render_catheter(joints, seq.shaft_angle_deg, s_px, rig)
     frames[k], mask[k], electrode[k] = render.render_frame(scene, empty_cache[stage], cimg,
                                                            float(draw.frame_times[k]), rng)
     d = joints[5] - joints[4]
-    tip_axis[k] = render.axis_deg(math.atan2(d[1], d[0]))
-    tip_xy[k] = render.to_px(joints[5], s_px)
-    joints_px[k] = render.to_px(joints, s_px)
+    tip_axis[k] = render.axis_deg(math.atan2(d[1], d[0]) + math.radians(rig.roll_deg))
+    px = render.to_px(joints, s_px)
+    if camera is not None:
+      px = px @ camera[:, :2].T + camera[:, 2]
+    tip_xy[k] = px[5]
+    joints_px[k] = px
     contact[k] = traj.contact[i]
-  tip_angle = np.array([render.fold_deg(a - seq.tissue_angle_deg) for a in tip_axis], np.float32)
+  # The tissue as the camera sees it: the roll turns the surface line with everything else.
+  tissue_image = float(seq.tissue_angle_deg) + rig.roll_deg
+  tip_angle = np.array([render.fold_deg(a - tissue_image) for a in tip_axis], np.float32)
   background = render.render_plate(scene, render.compose_empty(scene, traj.held_stage_mm), rng)
 
   meta = {
-      "tissue_angle_deg": float(seq.tissue_angle_deg),
+      "tissue_angle_deg": tissue_image,
       "amplitude_mm": float(seq.amplitude_mm),
       "frequency_hz": float(seq.frequency_hz),
       "mm_per_px": float(s_px),
@@ -180,6 +205,9 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int,
       "background": "empty scene with the stage at its held position",
       "source": "cforce.data.sim",
   }
+  if rig != rig_lib.NOMINAL:
+    meta["rig"] = rig.to_dict()
+    meta["tissue_angle_physical_deg"] = float(seq.tissue_angle_deg)
   truth = {
       "mask": mask,
       "electrode_mask": electrode,
@@ -220,8 +248,20 @@ def format_stats(stats: dict, num_frames: int, num_sequences: int) -> str:
   return "\n".join(lines)
 
 
+def sequence_rigs(num_sequences: int, seed: int, rig: str = "nominal", randomize: bool = False) -> list[rig_lib.Rig]:
+  """The rig of each sequence of a dataset: the named one, or with `randomize` one drawn per
+  sequence (rig.randomize) from its own stream of the seed, so the sequences' other draws are those
+  of the same seed on the nominal rig."""
+  if not randomize:
+    return [rig_lib.named(rig)] * num_sequences
+  if rig != "nominal":
+    raise ValueError(f"randomize draws every rig; it does not combine with the named rig {rig!r}")
+  streams = np.random.SeedSequence((seed, 0x726967)).spawn(num_sequences)
+  return [rig_lib.randomize(np.random.default_rng(s)) for s in streams]
+
+
 def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "small",
-                     progress: bool = True) -> dict:
+                     progress: bool = True, rig: str = "nominal", randomize: bool = False) -> dict:
   """Simulates a dataset of recordings into `out` and writes `out/stats.json`.
 
   Args:
@@ -231,6 +271,8 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
     seed: dataset seed.
     preset: 'paper' (≈3848 frames over sequences of 20–250 frames) or 'small' (20–40 frames each).
     progress: show a progress bar over sequences.
+    rig: a named rig of cforce.data.sim.rig.NAMED for every sequence.
+    randomize: draw a rig per sequence instead (`sequence_rigs`).
 
   Returns:
     The statistics dict written to stats.json (Table-I statistics over frame-synchronised forces,
@@ -246,6 +288,7 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
     raise ValueError("num_sequences must be at least 1")
   out = pathlib.Path(out)
   out.mkdir(parents=True, exist_ok=True)
+  rigs = sequence_rigs(n, seed, rig, randomize)
   root, *children = np.random.SeedSequence(seed).spawn(n + 1)
   lengths = p.lengths(np.random.default_rng(root), n)
   iterator = range(n)
@@ -255,7 +298,7 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
   forces = []
   names = [f"seq_{k:04d}" for k in range(n)]
   for k in iterator:
-    sim = simulate_sequence(np.random.default_rng(children[k]), int(lengths[k]))
+    sim = simulate_sequence(np.random.default_rng(children[k]), int(lengths[k]), rig=rigs[k])
     recording.write_recording(out / names[k], **sim.as_kwargs())
     # Recording.force without re-reading the frames: the log as written (7 decimals), interpolated.
     log = np.round(np.asarray(sim.force_log, np.float64), 7)
@@ -267,6 +310,7 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
       shutil.rmtree(stale)
   allf = np.concatenate(forces)
   stats = {**force_stats(allf), "num_frames": int(allf.shape[0]), "num_sequences": n,
-           "preset": preset, "seed": int(seed), "table_i": TABLE_I}
+           "preset": preset, "seed": int(seed), "table_i": TABLE_I,
+           "rig": rig_lib.RANDOMIZED if randomize else rig}
   atomic_write_text(out / "stats.json", json.dumps(stats, indent=2, sort_keys=True) + "\n")
   return stats

@@ -16,6 +16,7 @@ import numpy as np
 
 from cforce.data.sim import mechanics
 from cforce.data.sim import render
+from cforce.data.sim import rig as rig_lib
 
 FREQUENCIES_HZ = (0.02, 0.05, 0.1, 0.15, 0.2, 0.25)
 MAX_STROKE_MM = 12.5
@@ -85,9 +86,13 @@ class Draw:
   slab_left_mm: float
 
 
-def draw_sequence(rng: np.random.Generator, num_frames: int) -> Draw:
-  """Draws one sequence: rig set-up, actuation, tissue, stage, sensor and camera timing."""
-  mm_per_px = rng.uniform(0.085, 0.095)
+def draw_sequence(rng: np.random.Generator, num_frames: int, rig: rig_lib.Rig = rig_lib.NOMINAL) -> Draw:
+  """Draws one sequence: rig set-up, actuation, tissue, stage, sensor and camera timing.
+
+  The rig sets the camera scale's range and scales the phantom's stiffness and friction draws; the
+  generator is consumed the same way on every rig.
+  """
+  mm_per_px = rng.uniform(*rig.scale_mm_per_px)
   width_mm = render.WIDTH * mm_per_px
   t0 = rng.uniform(0.02, 0.08)
   jitter = np.clip(rng.normal(0.0, FRAME_JITTER_S, num_frames), -3 * FRAME_JITTER_S, 3 * FRAME_JITTER_S)
@@ -122,11 +127,11 @@ def draw_sequence(rng: np.random.Generator, num_frames: int) -> Draw:
       stage_speed_mm_s=rng.uniform(3.5, 4.5),
       stage_latency_s=rng.uniform(0.3, 0.55),
       contact_along_mm=0.0,
-      k_n=rng.uniform(0.12, 0.2),
+      k_n=rig.phantom_stiffness * rng.uniform(0.12, 0.2),
       hc_damping=rng.uniform(0.4, 1.2),
-      k_t=rng.uniform(1.5, 3.0),
-      mu_s=mu_s,
-      mu_k=mu_s * rng.uniform(0.8, 0.95),
+      k_t=rig.phantom_stiffness * rng.uniform(1.5, 3.0),
+      mu_s=rig.friction * mu_s,
+      mu_k=rig.friction * mu_s * rng.uniform(0.8, 0.95),
       noise_n=rng.uniform(0.003, 0.004),
       bias_n=tuple(rng.normal(0.0, 0.001, 2)),
   )

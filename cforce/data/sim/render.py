@@ -35,15 +35,16 @@ import cv2
 import numpy as np
 import scipy.spatial
 
+from cforce.data.sim import rig as rig_lib
+
 WIDTH, HEIGHT = 640, 480
 TUBE_MM = 2.0
 TIP_ELECTRODE_MM = 4.0
 RING_MM = 1.0
-RINGS_FROM_TIP_MM = ((6.0, 7.0), (9.0, 10.0), (12.0, 13.0))  # 2 mm spacing behind the 4 mm tip
+RINGS_FROM_TIP_MM = rig_lib.NOMINAL.rings_from_tip_mm  # 2 mm spacing behind the 4 mm tip
 SHEATH_MM = 2.9
 NOISE_SIGMA = 2.0
 _SUB = 4  # fixed-point bits for OpenCV drawing (1/16 px)
-_TUBE_RGB = np.array([28.0, 32.0, 40.0], np.float32)
 _TUBE_SPEC = 38.0
 _METAL_RGB = np.array([188.0, 188.0, 182.0], np.float32)
 _METAL_SPEC = 58.0
@@ -67,6 +68,11 @@ class Scene:
     stage_alpha: (H + pad, W) float32 coverage of the stage layer.
     sheath_rgb / sheath_alpha: (H, W, 3) / (H, W) float32 static sheath layer (premultiplied).
     gain: base illumination gain; drift_amp, drift_hz, drift_phase: its slow drift.
+    light: (H, W) float32 illumination field (the rig's gradient) or None for a uniform one.
+    flicker: STD of the per-frame gain factor.
+    camera: (2, 3) affine map of nominal px to the rig's, or None (rig.Rig.camera_matrix).
+    blur: the optics (motion-blur kernel (k, k) float32 or None, defocus STD px).
+    noise_sigma: sensor noise STD, grey levels.
   """
   mm_per_px: float
   backdrop: np.ndarray
@@ -78,6 +84,11 @@ class Scene:
   drift_amp: float
   drift_hz: float
   drift_phase: float
+  light: np.ndarray | None = None
+  flicker: float = 0.0
+  camera: np.ndarray | None = None
+  blur: tuple[np.ndarray | None, float] = (None, 0.0)
+  noise_sigma: float = NOISE_SIGMA
 
 
 def to_px(xy: np.ndarray, mm_per_px: float) -> np.ndarray:
@@ -105,10 +116,11 @@ def fold_deg(a: float) -> float:
   return a
 
 
-def sensor_noise(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-  """Zero-mean camera noise of STD ≈ NOISE_SIGMA grey levels, float32 of the given shape."""
+def sensor_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float = NOISE_SIGMA) -> np.ndarray:
+  """Zero-mean camera noise of STD ≈ sigma grey levels, float32 of the given shape."""
   idx = np.frombuffer(rng.bytes(math.prod(shape)), np.uint8).reshape(shape)
-  return np.take(_NOISE_LUT, idx)
+  lut = _NOISE_LUT if sigma == NOISE_SIGMA else _NOISE_LUT * np.float32(sigma / NOISE_SIGMA)
+  return np.take(lut, idx)
 
 
 def _fixed(px: np.ndarray) -> np.ndarray:
@@ -122,16 +134,25 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float
   return (n - n.mean()) / (n.std() + 1e-6)
 
 
-def make_backdrop(rng: np.random.Generator, mm_per_px: float) -> np.ndarray:
-  """A light, textured, non-uniform backdrop card: (H, W, 3) float32, grey ≲ 140."""
+def make_backdrop(rng: np.random.Generator, mm_per_px: float, rig: rig_lib.Rig = rig_lib.NOMINAL) -> np.ndarray:
+  """The backdrop behind the catheter: (H, W, 3) float32, grey ≲ 140.
+
+  'card' (the nominal rig): a light, non-uniform printed card with a faint 5 mm grid, tinted and
+  textured as the rig says; 'cloth': a woven green drape, its weave about 0.8 mm.
+  """
   yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
   cx, cy = rng.uniform(0.3, 0.7) * WIDTH, rng.uniform(0.3, 0.7) * HEIGHT
   r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / float(WIDTH * WIDTH)
+  if rig.backdrop == 'cloth':
+    return _cloth(rng, mm_per_px, xx, yy, r2)
   base = np.array([rng.uniform(122, 130), rng.uniform(120, 126), rng.uniform(112, 120)], np.float32)
+  base += np.asarray(rig.backdrop_tint, np.float32)
   lum = 6.0 - 40.0 * r2  # vignetting: centre brighter than the corners
-  lum += 4.0 * _smooth_noise(rng, (HEIGHT, WIDTH), 40.0)
-  lum += 1.5 * _smooth_noise(rng, (HEIGHT, WIDTH), 1.2)
+  lum += rig.backdrop_texture * 4.0 * _smooth_noise(rng, (HEIGHT, WIDTH), 40.0)
+  lum += rig.backdrop_texture * 1.5 * _smooth_noise(rng, (HEIGHT, WIDTH), 1.2)
   img = base[None, None, :] + lum[..., None]
+  if not rig.grid:
+    return img.astype(np.float32)
   # A faint 5 mm grid printed on the card, slightly rotated.
   grid = np.zeros((HEIGHT, WIDTH), np.uint8)
   pitch = 5.0 / mm_per_px
@@ -149,6 +170,19 @@ def make_backdrop(rng: np.random.Generator, mm_per_px: float) -> np.ndarray:
       cv2.line(grid, tuple(_fixed([px0, py0])), tuple(_fixed([px1, py1])), 255, 1, cv2.LINE_AA, _SUB)
   img -= (9.0 * grid.astype(np.float32) / 255.0)[..., None] * np.array([1.0, 1.1, 0.8], np.float32)
   return img.astype(np.float32)
+
+
+def _cloth(rng, mm_per_px, xx, yy, r2) -> np.ndarray:
+  """A woven drape: threads about 0.8 mm apart at a random angle, folds, vignetting."""
+  base = np.array([rng.uniform(80, 90), rng.uniform(112, 122), rng.uniform(100, 108)], np.float32)
+  ang = math.radians(rng.uniform(0, 90))
+  pitch = rng.uniform(0.7, 0.9) / mm_per_px
+  u = (xx * math.cos(ang) + yy * math.sin(ang)) * (2 * math.pi / pitch)
+  v = (-xx * math.sin(ang) + yy * math.cos(ang)) * (2 * math.pi / pitch)
+  weave = 5.0 * np.sin(u) * np.sin(v) + 2.0 * np.sin(2 * u)
+  lum = 8.0 - 45.0 * r2 + weave + 7.0 * _smooth_noise(rng, (HEIGHT, WIDTH), 60.0)
+  lum += 2.0 * _smooth_noise(rng, (HEIGHT, WIDTH), 1.0)
+  return (base[None, None, :] + lum[..., None]).astype(np.float32)
 
 
 def make_stage_layer(rng: np.random.Generator, mm_per_px: float, surface_origin: np.ndarray,
@@ -303,14 +337,17 @@ class CatheterImage:
   electrode: np.ndarray
 
 
-def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float) -> CatheterImage:
+def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float,
+                    rig: rig_lib.Rig = rig_lib.NOMINAL) -> CatheterImage:
   """Renders the catheter from its joint chain.
 
   Args:
     joints: (6, 2) world mm from mechanics.chain: sheath exit, section base, J1, J2, J3, tip end.
     shaft_angle_deg: sheath axis orientation (the tube starts inside the sheath along it).
     mm_per_px: camera scale.
+    rig: the catheter's look (tube colour, ring electrodes, tip electrode length).
   """
+  tip_mm = float(rig.tip_electrode_mm)
   a = math.radians(shaft_angle_deg)
   d = np.array([math.cos(a), math.sin(a)])
   tip = joints[5]
@@ -319,7 +356,7 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   # The wire's bending is spread over the flexible parts next to each joint; the tip electrode
   # (last 4 mm) stays straight, hence the short distal tangent at J3.
   poly = np.array([start, joints[1], joints[2], joints[3], joints[4], tip])
-  curve = centerline(poly, ((0.0, 0.0), (1.5, 2.5), (3.0, 3.0), (3.0, 0.45)))
+  curve = centerline(poly, ((0.0, 0.0), (1.5, 2.5), (3.0, 3.0), (3.0, 0.45 * tip_mm / TIP_ELECTRODE_MM)))
   seglen = np.linalg.norm(np.diff(curve, axis=0), axis=1)
   s = np.concatenate([[0.0], np.cumsum(seglen)])
   s_from_tip = s[-1] - s
@@ -346,7 +383,7 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   # sub-pixel phase (OpenCV's antialiased thick lines and fills step with the phase of an edge near
   # an axis, a shape error of a few hundredths of a degree per link that no camera makes). The tube
   # ends inside the tip electrode (its cap is hidden there).
-  tube_px = _densify(to_px(curve[s_from_tip >= 2.6], mm_per_px), 0.15)
+  tube_px = _densify(to_px(curve[s_from_tip >= 0.65 * tip_mm], mm_per_px), 0.15)
   near = np.zeros((h, w), np.uint8)  # only pixels near the tube are queried
   cv2.polylines(near, [_fixed(tube_px - shift)], False, 1, int(math.ceil(2 * r_px)) + 5, cv2.LINE_8, _SUB)
   iy, ix = np.nonzero(near)
@@ -358,17 +395,17 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   tube = np.clip(r_px - d_tube + 0.5, 0.0, 1.0)
   # Tip electrode: 4 mm × 2 mm with slightly rounded distal corners, coverage from its signed
   # distance in the same way; u along the tip's axis from the electrode's centre, v across it.
-  centre = to_px(tip - 0.5 * TIP_ELECTRODE_MM * tip_dir, mm_per_px)
+  centre = to_px(tip - 0.5 * tip_mm * tip_dir, mm_per_px)
   axis = np.array([tip_dir[0], -tip_dir[1]])  # world y up -> image y down
   u = ((gx - centre[0]) * axis[0] + (gy - centre[1]) * axis[1]) * mm_per_px
   v = np.abs(-(gx - centre[0]) * axis[1] + (gy - centre[1]) * axis[0]) * mm_per_px
-  half_l, half_w, rc = 0.5 * TIP_ELECTRODE_MM, 0.5 * TUBE_MM, 0.35
+  half_l, half_w, rc = 0.5 * tip_mm, 0.5 * TUBE_MM, 0.35
   box = np.maximum(np.abs(u) - half_l, v - half_w)
   corner = (u > half_l - rc) & (v > half_w - rc)
   sdf = np.where(corner, np.hypot(u - (half_l - rc), v - (half_w - rc)) - rc, box)
   electrode = np.clip(0.5 - sdf / mm_per_px, 0.0, 1.0)
   rings = np.zeros((h, w), np.float32)
-  for r0, r1 in RINGS_FROM_TIP_MM:
+  for r0, r1 in rig.rings_from_tip_mm:
     sub = _arc_slice(curve, s_from_tip, r0, r1)[::-1]
     band = fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02)).astype(np.float32) / 255.0
     rings = np.maximum(rings, np.minimum(band, tube))
@@ -378,7 +415,7 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   # Cylindrical shading from the distance to the tube's (or the electrode's) axis.
   off = np.clip(np.where(electrode > 0, v / mm_per_px, d_tube) / r_px, 0.0, 1.0)
   nz = np.sqrt(1.0 - off * off)[..., None]
-  tube_rgb = _TUBE_RGB * (0.55 + 0.45 * nz) + _TUBE_SPEC * nz ** 10
+  tube_rgb = np.asarray(rig.tube_rgb, np.float32) * (0.55 + 0.45 * nz) + _TUBE_SPEC * nz ** 10
   metal_rgb = _METAL_RGB + _METAL_SPEC * nz ** 3
   m = metal[..., None]
   rgb = tube_rgb * (1 - m) + metal_rgb * m
@@ -416,30 +453,83 @@ def render_frame(scene: Scene, empty: np.ndarray, cath: CatheterImage, t: float,
     empty: compose_empty(scene, stage) for this frame's stage position.
     cath: the catheter layer.
     t: frame time (s), for the illumination drift.
-    rng: source of the sensor noise.
+    rng: source of the sensor noise (and of the flicker, where the rig has one).
 
   Returns:
-    (frame (H,W,3) uint8 RGB, mask (H,W) bool catheter pixels, electrode (H,W) bool).
+    (frame (H,W,3) uint8 RGB, mask (H,W) bool catheter pixels, electrode (H,W) bool), in the rig's
+    camera (scene.camera).
   """
-  gain = np.float32(gain_at(scene, t))
+  gain = gain_at(scene, t)
+  if scene.flicker > 0:
+    gain *= 1.0 + scene.flicker * float(rng.standard_normal())
+  gain = np.float32(gain)
   img = empty * gain
   x0, y0, x1, y1 = cath.box
   # The sheath is in front of the catheter.
   sheath_a = scene.sheath_alpha[y0:y1, x0:x1, None]
   vis = cath.alpha[..., None] * (1 - sheath_a)
   img[y0:y1, x0:x1] = (empty[y0:y1, x0:x1] * (1 - vis) + cath.rgb * vis) * gain
-  img += sensor_noise(rng, img.shape)
+  vis_full = np.zeros((HEIGHT, WIDTH), np.float32)
+  vis_full[y0:y1, x0:x1] = vis[..., 0]
+  electrode_full = np.zeros((HEIGHT, WIDTH), np.float32)
+  electrode_full[y0:y1, x0:x1] = cath.electrode * (1 - sheath_a[..., 0])
+  img, (vis_full, electrode_full) = _camera(scene, img, vis_full, electrode_full)
+  img += sensor_noise(rng, img.shape, scene.noise_sigma)
   np.rint(img, out=img)
   np.clip(img, 0, 255, out=img)
-  frame = img.astype(np.uint8)
-  mask = np.zeros((HEIGHT, WIDTH), bool)
-  mask[y0:y1, x0:x1] = vis[..., 0] >= 0.5
-  electrode = np.zeros((HEIGHT, WIDTH), bool)
-  electrode[y0:y1, x0:x1] = (cath.electrode * (1 - sheath_a[..., 0])) >= 0.5
-  return frame, mask, electrode
+  return img.astype(np.uint8), vis_full >= 0.5, electrode_full >= 0.5
+
+
+def _camera(scene: Scene, img: np.ndarray, *layers: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+  """The rig's illumination field, camera pose and optics on a composed image (float32 levels), and
+  its pose on coverage layers (the truth masks stay geometric: no blur)."""
+  if scene.light is not None:
+    img = img * scene.light[..., None]
+  layers = list(layers)
+  if scene.camera is not None:
+    m = np.asarray(scene.camera, np.float64)
+    img = cv2.warpAffine(img, m, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    layers = [cv2.warpAffine(a, m, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+              for a in layers]
+  kernel, defocus = scene.blur
+  if kernel is not None:
+    img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT_101)
+  if defocus > 0:
+    img = cv2.GaussianBlur(img, (0, 0), defocus, borderType=cv2.BORDER_REFLECT_101)
+  return np.ascontiguousarray(img, np.float32), layers
 
 
 def render_plate(scene: Scene, empty: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-  """The background plate: the empty scene at base gain with sensor noise, (H, W, 3) uint8."""
-  img = empty * np.float32(scene.gain) + sensor_noise(rng, empty.shape)
+  """The background plate: the empty scene at base gain with sensor noise, (H, W, 3) uint8, through
+  the same camera and optics as the frames."""
+  img, _ = _camera(scene, empty * np.float32(scene.gain))
+  img = img + sensor_noise(rng, empty.shape, scene.noise_sigma)
   return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def illumination(rng: np.random.Generator, gradient: float) -> np.ndarray | None:
+  """A linear illumination field of `gradient` peak-to-peak across the frame along a random
+  direction, (H, W) float32 about 1; None when gradient is 0 (nothing is drawn)."""
+  if gradient <= 0:
+    return None
+  a = rng.uniform(0.0, 2 * math.pi)
+  yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
+  u = (xx - WIDTH / 2) * math.cos(a) + (yy - HEIGHT / 2) * math.sin(a)
+  span = abs(WIDTH * math.cos(a)) + abs(HEIGHT * math.sin(a))
+  return (1.0 + gradient * u / span).astype(np.float32)
+
+
+def motion_kernel(rng: np.random.Generator, length_px: float) -> np.ndarray | None:
+  """A normalised linear blur kernel of `length_px` along a random direction; None when 0."""
+  if length_px <= 0:
+    return None
+  size = int(math.ceil(length_px)) | 1
+  size = max(size, 3)
+  k = np.zeros((size * 4, size * 4), np.uint8)
+  a = rng.uniform(0.0, math.pi)
+  c = (size * 4 - 1) / 2.0
+  d = 2.0 * length_px * np.array([math.cos(a), math.sin(a)])  # half the length, at 4x
+  p0, p1 = np.array([c, c]) - d, np.array([c, c]) + d
+  cv2.line(k, tuple(_fixed(p0)), tuple(_fixed(p1)), 255, 1, cv2.LINE_AA, _SUB)
+  k = cv2.resize(k.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA)
+  return (k / k.sum()).astype(np.float32)
