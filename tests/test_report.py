@@ -91,3 +91,16 @@ def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path, s
   assert ' fold ' not in again.stderr  # nothing retrained: every fold was read from its cv.json
   assert (tmp_path / 'docs' / 'results.md').read_text().split('## Wall times')[0].split('## Setup')[1] == \
       page.split('## Wall times')[0].split('## Setup')[1]
+
+
+def test_a_marked_section_is_replaced_in_place_and_kept_apart(tmp_path):
+  page = tmp_path / 'results.md'
+  page.write_text('# Results\n\ntable\n')
+  b, e = report.ROBUSTNESS_BEGIN, report.ROBUSTNESS_END
+  report.write_section(page, b, e, '## Robustness\n\nfirst\n')
+  assert page.read_text() == f'# Results\n\ntable\n\n{b}\n## Robustness\n\nfirst\n{e}\n'
+  page.write_text(page.read_text() + 'after\n')
+  report.write_section(page, b, e, '## Robustness\n\nsecond')
+  assert page.read_text() == f'# Results\n\ntable\n\n{b}\n## Robustness\n\nsecond\n{e}\nafter\n'
+  assert report.read_section(page, b, e) == '## Robustness\n\nsecond\n'
+  assert report.read_section(tmp_path / 'none.md', b, e) == ''
