@@ -39,7 +39,10 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            parameters from train.init_checkpoint ('best', 'latest' or a step), a fresh
                            optimiser; train.init_stats 'source' keeps its standardisation statistics
                            (the network starts as exactly that network), 'data' re-estimates them on
-                           this run's training split (inputs of another scale on a new rig)
+                           this run's training split (inputs of another scale on a new rig);
+                           train.init_linear 'refit' starts the linear path (model.geometry_skip) at
+                           the ridge fit of this run's training split instead of the source's (a
+                           catheter that deflects otherwise for the same force), 'source' keeps it
   train.devices            data-parallel over this many devices (0 = every device JAX sees; the batch
                            is split along its sequences, cforce.parallel)
   interval.level           nominal coverage of the per-frame interval written beside every estimate
@@ -122,6 +125,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.train.devices = 0
   c.train.init_from = ''            # a run directory: start from its parameters (fine-tuning)
   c.train.init_checkpoint = 'best'  # which of its checkpoints: 'best', 'latest' or a step
+  c.train.init_linear = 'source'    # 'source': its linear path; 'refit': the ridge fit on this run's data
   c.train.init_stats = 'source'     # 'source': its standardisation statistics; 'data': this run's
 
   c.interval = ml_collections.ConfigDict()

@@ -240,13 +240,14 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
 
 
-def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
+def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None,
+                 force: bool = False) -> dict[str, np.ndarray] | None:
   """The starting kernel (7G, 2) and bias (2,) of the estimator's linear path (`geometry_skip`) under
-  model.geometry_skip_init='ridge': `cforce.baselines.fit_ridge` (grouped-CV strength) of the training
-  split's standardised force on the standardised history the path reads, with `stats` (from
-  `data_statistics`). None when the path starts at random."""
+  model.geometry_skip_init='ridge' (or `force`): `cforce.baselines.fit_ridge` (grouped-CV strength) of
+  the training split's standardised force on the standardised history the path reads, with `stats`
+  (from `data_statistics`, or a source run's). None when the path starts at random."""
   m = config.model
-  if m.geometry_skip_init != 'ridge' or stats is None:
+  if (m.geometry_skip_init != 'ridge' and not force) or stats is None:
     return None
   geometry = bool(m.use_geometry)
   x, y = [], []

@@ -330,16 +330,25 @@ def update_progress(progress: Mapping, val: float, epoch: int, patience: int) ->
 
 
 INIT_STATS = ('source', 'data')
+INIT_LINEAR = ('source', 'refit')
 
 
-def warm_start(config, state: State, model, tx, batch: Batch) -> State:
+def warm_start(config, state: State, model, tx, batch: Batch, data: experiment.Data | None = None) -> State:
   """A fresh `state` whose parameters (and, with train.init_stats 'source', standardisation and
   BatchNorm statistics) are those of the run at train.init_from; the optimiser starts afresh.
+
+  With train.init_linear 'refit' the linear path (model.geometry_skip) starts instead at the ridge
+  fit of `data`'s training split under the statistics the run uses (`experiment.linear_start`): on a
+  rig whose catheter answers a force with another deflection the readout of the deflection changes
+  most, and a few recordings fix a linear map in closed form better than a few hundred steps move it.
 
   Raises CheckpointError naming the source when it is not a run or holds another network."""
   src = pathlib.Path(config.train.init_from)
   if config.train.init_stats not in INIT_STATS:
     raise ConfigError(f"train.init_stats: {config.train.init_stats!r} is not one of {', '.join(INIT_STATS)}")
+  init_linear = config.train.get('init_linear', 'source')
+  if init_linear not in INIT_LINEAR:
+    raise ConfigError(f"train.init_linear: {init_linear!r} is not one of {', '.join(INIT_LINEAR)}")
   src_config = ckpt_lib.load_config(src)
   b, sb = config.model.backbone, src_config.model.backbone
   if b.frozen and not b.weights and src_config.seed != config.seed:
@@ -359,6 +368,14 @@ def warm_start(config, state: State, model, tx, batch: Batch) -> State:
       model_state[k] = v
   what = ('its standardisation statistics' if config.train.init_stats == 'source' else
           "standardisation statistics re-estimated on this run's training split")
+  if init_linear == 'refit':
+    if 'geometry_skip' not in params or data is None or 'stats' not in model_state:
+      raise ConfigError('train.init_linear=refit: the network has no linear path to refit '
+                        '(model.geometry_skip and model.standardize)')
+    stats = {k: np.asarray(v) for k, v in model_state['stats'].items()}
+    linear = experiment.linear_start(data, config, stats, force=True)
+    params = {**params, 'geometry_skip': {k: jnp.asarray(v, jnp.float32) for k, v in linear.items()}}
+    what += ", the linear path refitted on this run's training split"
   print(f'cforce: starting from {src} (step {step}): its parameters, {what}', file=sys.stderr)
   out = {**state, 'params': params, 'opt_state': tx.init(params)}
   if model_state:
@@ -375,7 +392,7 @@ def create_state(config, workdir: pathlib.Path, model, tx, data: experiment.Data
   linear = None if config.train.init_from else experiment.linear_start(data, config, stats)
   state = init_state(config, model, tx, batch, stats, linear)
   if config.train.init_from and not resuming:
-    state = warm_start(config, state, model, tx, batch)
+    state = warm_start(config, state, model, tx, batch, data)
   progress = new_progress()
   if resuming:
     saved, step = ckpts.restore({**state, **_progress_arrays(progress)}, 'latest')

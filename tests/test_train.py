@@ -505,3 +505,37 @@ def test_a_run_starts_from_another_runs_parameters(data_dir, tmp_path, capsys):
   c.seed = 5
   with pytest.raises(ConfigError, match='use --config.seed=0'):
     training.train(experiment.resolve_config(c), tmp_path / 'seeded')
+
+
+def test_fine_tuning_can_refit_the_linear_path_on_the_new_recordings(data_dir, tmp_path):
+  """train.init_linear=refit: the linear path starts at the ridge fit of this run's training split under
+  the source's statistics; everything else is the source's. Without a linear path it is refused."""
+
+  def geometric(epochs):
+    c = _config(data_dir, epochs=epochs)
+    c.model.use_geometry = c.model.geometry_history = c.model.geometry_skip = True
+    c.model.geometry_skip_init = 'ridge'
+    return c
+
+  src = tmp_path / 'src'
+  training.train(experiment.resolve_config(geometric(1)), src)
+  c = geometric(1)
+  c.train.init_from, c.train.init_linear, c.optim.learning_rate = str(src), 'refit', 1e-12
+  c.data.train_sequences = 3
+  config = experiment.resolve_config(c)
+  state, _ = training.train(config, tmp_path / 'refit')
+  raw, _ = checkpoint.Checkpoints(src).restore_raw('best')
+  source_stats = {k: np.asarray(v) for k, v in raw['model_state']['stats'].items()}
+  want = experiment.linear_start(experiment.load_data(config), config, source_stats, force=True)
+  got = state['params']['geometry_skip']
+  np.testing.assert_allclose(np.asarray(got['kernel']), want['kernel'], atol=1e-6)
+  assert not np.allclose(np.asarray(got['kernel']), np.asarray(raw['params']['geometry_skip']['kernel']), atol=1e-4)
+  for name in state['params']:
+    if name != 'geometry_skip':
+      for a, b in zip(_leaves(state['params'][name]), _leaves(raw['params'][name])):
+        np.testing.assert_allclose(a, b, atol=1e-8)
+  plain = _config(data_dir, epochs=1)
+  plain.train.init_from, plain.train.init_linear = str(src), 'refit'
+  plain.model.use_geometry = plain.model.geometry_history = True  # same network, no linear path
+  with pytest.raises((ConfigError, checkpoint.CheckpointError)):
+    training.train(experiment.resolve_config(plain), tmp_path / 'plain')

@@ -17,8 +17,9 @@ resumes, and seeds can run in separate processes with --no-page before one last 
      the truth and ViBe's mean IoU with the true catheter mask once the stage has settled;
   4. adaptation to each mechanics shift in --adapt: K = --shots of --pool recordings of that rig
      (seed S + 700), one of them for validation; the randomized run fine-tuned on them
-     (`train.init_from`, --finetune_steps at --finetune_lr), the demo trained from scratch on them, and
-     the randomized run not adapted, all tested on the rig's test sequences of step 2.
+     (`train.init_from`, --finetune_steps at --finetune_lr, its linear path refitted on them:
+     `train.init_linear=refit`), the demo trained from scratch on them, and the randomized run not
+     adapted, all tested on the rig's test sequences of step 2.
 
 WORK/S/results.json collects a seed; OUT/robustness.json and the section of OUT/results.md between
 its markers (report.ROBUSTNESS_BEGIN / END; the rest of the page is left as it is) the mean over seeds.
@@ -162,7 +163,8 @@ def run_seed(args, seed: int) -> dict:
                 'data.paper_test_each': 0, 'data.val_fraction': 0.01, 'train.evaluate': False}
       ft = work / f'finetune-{name}-k{k}'
       _train(_demo_config(args, **common, **{'train.init_from': str(runs['randomized']), 'train.steps': args.finetune_steps,
-                                       'optim.learning_rate': args.finetune_lr, 'optim.warmup_steps': 10}), ft)
+                                             'optim.learning_rate': args.finetune_lr, 'optim.warmup_steps': 10,
+                                             'train.init_linear': args.finetune_linear}), ft)
       sc = work / f'scratch-{name}-k{k}'
       _train(_demo_config(args, **common), sc)
       rows[f'finetune_k{k}'] = _evaluate(ft, test[name])
@@ -258,6 +260,8 @@ def main(argv=None) -> int:
   p.add_argument('--adapt', default='stiff')
   p.add_argument('--finetune_steps', type=int, default=300)
   p.add_argument('--finetune_lr', type=float, default=1e-3)
+  p.add_argument('--finetune_linear', default='refit', choices=('refit', 'source'),
+                 help="train.init_linear of the fine-tuned runs")
   p.add_argument('--no-page', dest='page', action='store_false')
   p.add_argument('--config', default='experiments/demo.py', help='the experiment trained (path[:argument])')
   p.add_argument('--set', action='append', default=[], metavar='FIELD=JSON',
