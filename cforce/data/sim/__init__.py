@@ -1,7 +1,12 @@
-"""Simulated catheter rig: physics (mechanics.py), camera and renderer (render.py), presets.
+"""Simulated catheter rig: physics (mechanics.py), camera and renderer (render.py), presets, and
+the rig itself (rig.py: camera, lighting, scene, optics, catheter look and mechanics; named shifts
+and randomized rigs).
 
 `simulate_sequence` produces one recording's arrays; `simulate_dataset` writes a folder of
 recordings (cforce.data.recording format) plus `stats.json` with Table-I-style force statistics.
+A sequence filmed on a rig other than the nominal one records it in meta.json (`rig`, and the
+physical tissue angle beside the one in the image, `tissue_angle_physical_deg`); its ground truth is
+in the rig's image (joints_px, tip_xy_px and the masks moved with the camera).
 
 Each sequence is deterministic given its numpy Generator; `simulate_dataset` derives one per
 sequence from the seed (`SeedSequence(seed).spawn`), so equal seeds write byte-identical files.
