@@ -66,8 +66,9 @@ def sequence_design(example: Mapping[str, np.ndarray], links: bool = False) -> n
 TRUTH_KEYS = ('q', 'force_true')
 
 
-def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray]):
-  """Standardised ridge regression, its strength chosen by sequence-grouped CV (module doc)."""
+def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray], alphas: Sequence[float] = ALPHAS):
+  """Standardised ridge regression, its strength chosen among `alphas` by sequence-grouped CV (module
+  doc)."""
   # Imported here: scikit-learn loads in ~1 s, and only evaluation needs it.
   from sklearn.linear_model import Ridge  # pylint: disable=g-import-not-at-top
   from sklearn.model_selection import GridSearchCV, GroupKFold  # pylint: disable=g-import-not-at-top
@@ -80,7 +81,7 @@ def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray]):
   folds = min(5, len(targets))
   if folds < 2:
     return pipe.set_params(ridge__alpha=1.0).fit(x, y)
-  search = GridSearchCV(pipe, {'ridge__alpha': ALPHAS}, cv=GroupKFold(folds), scoring='neg_mean_absolute_error')
+  search = GridSearchCV(pipe, {'ridge__alpha': list(alphas)}, cv=GroupKFold(folds), scoring='neg_mean_absolute_error')
   search.fit(x, y, groups=groups)
   return search.best_estimator_
 

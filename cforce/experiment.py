@@ -240,14 +240,23 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
   return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
 
 
-def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None,
-                 force: bool = False) -> dict[str, np.ndarray] | None:
+# Strengths of a refit towards a source run's linear path: up to ones that leave it as it was.
+REFIT_ALPHAS = tuple(float(a) for a in np.logspace(-3, 6, 19))
+
+
+def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None, *, force: bool = False,
+                 prior: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray] | None:
   """The starting kernel (7G, 2) and bias (2,) of the estimator's linear path (`geometry_skip`) under
   model.geometry_skip_init='ridge' (or `force`): `cforce.baselines.fit_ridge` (grouped-CV strength) of
   the training split's standardised force on the standardised history the path reads, with `stats`
-  (from `data_statistics`, or a source run's). None when the path starts at random."""
+  (from `data_statistics`, or a source run's). None when the path starts at random.
+
+  prior: another path's {'kernel', 'bias'} (a source run's, fine-tuning): the fit is of the change to
+  it, shrunk towards none (strengths up to REFIT_ALPHAS' largest), so a few recordings move it only as
+  far as grouped CV over them supports; with fewer than two training sequences it stays as it is.
+  """
   m = config.model
-  if (m.geometry_skip_init != 'ridge' and not force) or stats is None:
+  if (m.geometry_skip_init != 'ridge' and not force and prior is None) or stats is None:
     return None
   geometry = bool(m.use_geometry)
   x, y = [], []
@@ -258,10 +267,18 @@ def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None,
     h = history.causal_history(np.concatenate(cols, axis=1))
     x.append((h - stats['history_mean']) / stats['history_std'])
     y.append((np.asarray(item['force'], np.float64) - stats['force_mean']) / stats['force_std'])
-  fit = baselines.fit_ridge(x, y)
+  kernel0, bias0, alphas = 0.0, 0.0, baselines.ALPHAS
+  if prior is not None:
+    kernel0, bias0 = np.asarray(prior['kernel'], np.float64), np.asarray(prior['bias'], np.float64)
+    if len(x) < 2:
+      return {'kernel': kernel0.astype(np.float32), 'bias': bias0.astype(np.float32)}
+    y = [yi - (xi @ kernel0 + bias0) for xi, yi in zip(x, y)]
+    alphas = REFIT_ALPHAS
+  fit = baselines.fit_ridge(x, y, alphas)
   scaler, ridge = fit.steps[0][1], fit.steps[1][1]
   coef = ridge.coef_ / scaler.scale_  # (2, 7G): back from scikit-learn's own standardisation
-  return {'kernel': coef.T.astype(np.float32), 'bias': (ridge.intercept_ - coef @ scaler.mean_).astype(np.float32)}
+  return {'kernel': (kernel0 + coef.T).astype(np.float32),
+          'bias': (bias0 + ridge.intercept_ - coef @ scaler.mean_).astype(np.float32)}
 
 
 def batches_of(data: Data, indices: Sequence[int], config, *, epoch: int | None = None,

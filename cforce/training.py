@@ -337,10 +337,12 @@ def warm_start(config, state: State, model, tx, batch: Batch, data: experiment.D
   """A fresh `state` whose parameters (and, with train.init_stats 'source', standardisation and
   BatchNorm statistics) are those of the run at train.init_from; the optimiser starts afresh.
 
-  With train.init_linear 'refit' the linear path (model.geometry_skip) starts instead at the ridge
-  fit of `data`'s training split under the statistics the run uses (`experiment.linear_start`): on a
-  rig whose catheter answers a force with another deflection the readout of the deflection changes
-  most, and a few recordings fix a linear map in closed form better than a few hundred steps move it.
+  With train.init_linear 'refit' the linear path (model.geometry_skip) is refitted on `data`'s
+  training split under the statistics the run uses, as a grouped-CV ridge fit of its change from
+  the source's (`experiment.linear_start` with `prior`): on a rig whose catheter answers a force with
+  another deflection the readout of the deflection changes most, and a few recordings fix a linear
+  map in closed form better than a few hundred steps move it, while the shrinkage keeps one or two
+  recordings from throwing the source's away.
 
   Raises CheckpointError naming the source when it is not a run or holds another network."""
   src = pathlib.Path(config.train.init_from)
@@ -373,7 +375,7 @@ def warm_start(config, state: State, model, tx, batch: Batch, data: experiment.D
       raise ConfigError('train.init_linear=refit: the network has no linear path to refit '
                         '(model.geometry_skip and model.standardize)')
     stats = {k: np.asarray(v) for k, v in model_state['stats'].items()}
-    linear = experiment.linear_start(data, config, stats, force=True)
+    linear = experiment.linear_start(data, config, stats, prior=jax.device_get(params['geometry_skip']))
     params = {**params, 'geometry_skip': {k: jnp.asarray(v, jnp.float32) for k, v in linear.items()}}
     what += ", the linear path refitted on this run's training split"
   print(f'cforce: starting from {src} (step {step}): its parameters, {what}', file=sys.stderr)

@@ -526,10 +526,17 @@ def test_fine_tuning_can_refit_the_linear_path_on_the_new_recordings(data_dir, t
   state, _ = training.train(config, tmp_path / 'refit')
   raw, _ = checkpoint.Checkpoints(src).restore_raw('best')
   source_stats = {k: np.asarray(v) for k, v in raw['model_state']['stats'].items()}
-  want = experiment.linear_start(experiment.load_data(config), config, source_stats, force=True)
+  want = experiment.linear_start(experiment.load_data(config), config, source_stats,
+                                 prior={k: np.asarray(v) for k, v in raw['params']['geometry_skip'].items()})
   got = state['params']['geometry_skip']
   np.testing.assert_allclose(np.asarray(got['kernel']), want['kernel'], atol=1e-6)
   assert not np.allclose(np.asarray(got['kernel']), np.asarray(raw['params']['geometry_skip']['kernel']), atol=1e-4)
+  # One training sequence supports no grouped CV of the change: the source's path stays.
+  c.data.train_sequences = 1
+  one = experiment.resolve_config(c)
+  prior = {k: np.asarray(v) for k, v in raw['params']['geometry_skip'].items()}
+  kept = experiment.linear_start(experiment.load_data(one), one, source_stats, prior=prior)
+  np.testing.assert_array_equal(kept['kernel'], prior['kernel'])
   for name in state['params']:
     if name != 'geometry_skip':
       for a, b in zip(_leaves(state['params'][name]), _leaves(raw['params'][name])):

@@ -151,7 +151,10 @@ def run_seed(args, seed: int) -> dict:
   for name in rig_lib.NAMED:
     test[name] = _simulate(work / 'test' / name, args.num_test, seed + TEST_SEED_OFFSET, name)
     out['rigs'][name] = {kind: _evaluate(run, test[name]) for kind, run in runs.items()}
-    out['rigs'][name]['preprocessing'] = preprocessing_scores(test[name])
+    scores = work / 'test' / f'{name}-preprocessing.json'
+    if not scores.exists():
+      atomic_write_text(scores, to_json(preprocessing_scores(test[name])) + '\n')
+    out['rigs'][name]['preprocessing'] = json.loads(scores.read_text())
     print(f'seed {seed} {name}: ' + ', '.join(f'{k} {v["mae"]:.4f}' for k, v in out['rigs'][name].items()
                                              if 'mae' in v), flush=True)
   for name in args.adapt:
