@@ -1,6 +1,6 @@
 """Robustness to a new rig and adaptation to it: the robustness section of docs/results.md.
 
-  python tools/robustness.py --seeds 91,92 --work runs/robustness --out docs
+  python tools/robustness.py --seeds 105,106 --dev_seeds 101,102,103,104 --work runs/robustness --out docs
 
 For each simulator seed S (each step is skipped when its result is already in WORK, so the command
 resumes, and seeds can run in separate processes with --no-page before one last call writes the page):
@@ -22,7 +22,8 @@ resumes, and seeds can run in separate processes with --no-page before one last 
      adapted, all tested on the rig's test sequences of step 2.
 
 WORK/S/results.json collects a seed; OUT/robustness.json and the section of OUT/results.md between
-its markers (report.ROBUSTNESS_BEGIN / END; the rest of the page is left as it is) the mean over seeds.
+its markers (report.ROBUSTNESS_BEGIN / END; the rest of the page is left as it is) the mean over
+--seeds, and a paragraph on --dev_seeds, the seeds the fine-tuning recipe was chosen on.
 """
 
 from __future__ import annotations
@@ -215,7 +216,11 @@ def summarize(results: list[dict], shots, adapt) -> tuple[dict, str]:
       'sequences each filmed on a rig drawn at random (`--config.data.sim_randomize=True`), then '
       'tested on each named rig (`cforce.data.sim.rig`). MAE in N, mean over the seeds; *rel* is '
       'the MAE over the same network\'s MAE on the nominal rig; the median and ridge baselines are '
-      'fitted on each network\'s own training sequences; the oracle reads the true configuration.',
+      'fitted on each network\'s own training sequences. The oracle (the ridge model on the true '
+      'configuration) and the ridge column are fitted on the nominal run\'s training sequences, so on a '
+      'mechanics shift they are the nominal catheter\'s models applied to another catheter, not that '
+      'catheter\'s limits. Preprocessing: the share of frames whose tip angle is within 1° of the truth, '
+      'and ViBe\'s mean IoU with the true catheter mask once the stage has settled.',
       '',
       '| rig | what changes | nominal-trained MAE | rel | randomized-trained MAE | rel | ridge (nominal) | median | oracle | '
       'noise floor | tip within 1° | ViBe IoU |',
@@ -230,31 +235,67 @@ def summarize(results: list[dict], shots, adapt) -> tuple[dict, str]:
                  f'{r["randomized_rel"]:.2f}× | {r["nominal_ridge"]:.4f} | {r["nominal_median"]:.4f} | '
                  f'{r["nominal_oracle"]:.4f} | {r["nominal_noise_floor"]:.4f} | {100 * r["tip_within_1deg"]:.1f} % | '
                  f'{r["vibe_iou"]:.3f} |')
+  worst_nominal = max(summary['rigs'][n]['nominal_rel'] for n in render)
+  mech = ', '.join(f'{summary["rigs"][n]["randomized_rel"]:.2f}× on `{n}`' for n in rig_lib.MECHANICS_SHIFTS)
   lines += ['', f'Trained on randomized rigs, the worst render shift costs {worst:.2f}× the nominal MAE '
             f'(per seed: ' + ', '.join(
                 f'{max(r["rigs"][n]["randomized"]["mae"] / r["rigs"]["nominal"]["randomized"]["mae"] for n in render):.2f}×'
-                for r in results) + ').', '']
+                for r in results) + f'); trained on the nominal rig alone, {worst_nominal:.2f}×: what the networks '
+            'read (the tip angle, the mask moments and the links reading off the tube\'s edges) is geometry that '
+            'the preprocessing recovers on every render shift, so randomizing buys little here. The mechanics '
+            f'shifts cost the randomized network {mech}: a catheter that bends otherwise for the same force '
+            'needs recordings of it.', '']
   for name in adapt:
     a = summary['adaptation'][name]
     changed = ', '.join(f'{k} = {v}' for k, v in rig_lib.named(name).changes().items())
     lines += [f'**Adapting to the `{name}` rig** ({changed}; nominal {", ".join(f"{k} = {rig_lib.NOMINAL.to_dict()[k]}" for k in rig_lib.named(name).changes())}), tested on its test '
               'sequences; K recordings of the rig, one of them for validation; the ridge column is the '
-              'baseline fitted on the same training recordings:', '',
+              'baseline fitted on the same training recordings; mean over the seeds (each seed in brackets):', '',
               '| recordings K | fine-tuned from the randomized run | from scratch on the K | ridge on the K | not adapted |',
               '|---|---|---|---|---|']
+    def cell(key, field='mae'):
+      per = ', '.join(f'{r["adaptation"][name][key][field]:.4f}' for r in results)
+      return f'{a[key][field]:.4f} ({per})'
+
     for k in shots:
-      ft, sc = a.get(f'finetune_k{k}'), a.get(f'scratch_k{k}')
-      if ft is None:
+      if f'finetune_k{k}' not in a:
         continue
-      lines.append(f'| {k} | {ft["mae"]:.4f} | {sc["mae"]:.4f} | {ft["ridge"]:.4f} | {a["none"]["mae"]:.4f} |')
+      lines.append(f'| {k} | {cell(f"finetune_k{k}")} | {cell(f"scratch_k{k}")} | {cell(f"finetune_k{k}", "ridge")} | '
+                   f'{cell("none")} |')
+    lines.append('')
+    for k in shots:
+      if f'finetune_k{k}' not in a:
+        continue
+      ft, sc, none = a[f'finetune_k{k}']['mae'], a[f'scratch_k{k}']['mae'], a['none']['mae']
+      wins = sum(r['adaptation'][name][f'finetune_k{k}']['mae'] < min(r['adaptation'][name][f'scratch_k{k}']['mae'],
+                                                                     r['adaptation'][name]['none']['mae'])
+                 for r in results)
+      lines.append(f'With {k} recordings, fine-tuning is {ft / none:.2f}× the unadapted network and {ft / sc:.2f}× '
+                   f'training from scratch on them (beating both on {wins} of {len(results)} seeds).')
     lines.append('')
   return summary, '\n'.join(lines).strip() + '\n'
+
+
+def development_note(dev: list[dict], summary: dict, shots, adapt) -> str:
+  """A paragraph on the seeds the choices were made on (--dev_seeds)."""
+  from cforce.data.sim import rig as rig_lib  # pylint: disable=g-import-not-at-top
+  seeds = ', '.join(str(r['seed']) for r in dev)
+  worst = max(summary['rigs'][n]['randomized_rel'] for n in rig_lib.RENDER_SHIFTS)
+  parts = [f'The fine-tuning recipe (refitting the linear path, its shrinkage, 300 steps at 1e-3) was chosen '
+           f'on seeds {seeds}, which the tables above do not use. There, the worst render shift cost the '
+           f'randomized network {worst:.2f}× its nominal MAE']
+  for name in adapt:
+    a = summary['adaptation'][name]
+    parts.append('; on `' + name + '`, fine-tuned / scratch / not adapted: ' + ', '.join(
+        f'K = {k}: {a[f"finetune_k{k}"]["mae"]:.4f} / {a[f"scratch_k{k}"]["mae"]:.4f} / {a["none"]["mae"]:.4f}'
+        for k in shots if f'finetune_k{k}' in a))
+  return ''.join(parts) + '.\n'
 
 
 @cli_main
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  p.add_argument('--seeds', default='91,92')
+  p.add_argument('--seeds', default='105,106')
   p.add_argument('--work', default='runs/robustness')
   p.add_argument('--out', default='docs')
   p.add_argument('--num_test', type=int, default=8)
@@ -266,6 +307,7 @@ def main(argv=None) -> int:
   p.add_argument('--finetune_linear', default='refit', choices=('refit', 'source'),
                  help="train.init_linear of the fine-tuned runs")
   p.add_argument('--no-page', dest='page', action='store_false')
+  p.add_argument('--dev_seeds', default='', help='seeds the choices were made on: summarised apart')
   p.add_argument('--config', default='experiments/demo.py', help='the experiment trained (path[:argument])')
   p.add_argument('--set', action='append', default=[], metavar='FIELD=JSON',
                  help='a config override for every run, e.g. data.sim_num_sequences=12')
@@ -280,6 +322,12 @@ def main(argv=None) -> int:
   if not args.page:
     return 0
   summary, section = summarize(results, args.shots, args.adapt)
+  if args.dev_seeds:
+    dev = [run_seed(args, int(s)) for s in args.dev_seeds.split(',')]
+    dev_summary, _ = summarize(dev, args.shots, args.adapt)
+    summary['development'] = dev_summary
+    section += '\n' + development_note(dev, dev_summary, args.shots, args.adapt)
+    section = section.replace(f'--seeds {args.seeds}`', f'--seeds {args.seeds} --dev_seeds {args.dev_seeds}`', 1)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   atomic_write_text(out / 'robustness.json', to_json(summary, indent=2) + '\n')
