@@ -31,8 +31,12 @@ split.
 training split's frames give their mean and a shrunk (Ledoit–Wolf) covariance; the score is the
 distance divided by √D (about 1 for a typical training frame). A frame is flagged when its score
 exceeds the 99th percentile of held-out scores (each training sequence scored by the model fitted
-without it, and the calibration sequences), or when no tip electrode was found in it. A camera that moved, a lighting change that floods the background subtraction, or a catheter
-leaving the view move these numbers far from where the training data put them.
+without it, and the calibration sequences), or when no tip electrode was found in it. A camera that
+moved, a lighting change that floods the background subtraction, or a catheter leaving the view move
+these numbers far from where the training data put them. What the score cannot see is a rig whose
+mechanics differ: a stiffer catheter bends into shapes the training data hold, for other forces (on
+the simulator's `stiff` rig it flagged none of the frames, and the unadapted 90 % interval covered Z
+on 58 % of them; docs/results.md, robustness). Only recordings of that rig tell.
 
 Everything a run needs is one JSON file, RUN/calibration.json, written by `cforce.evaluate` (and by
 training's final evaluation) and read by `cforce.stream`.
