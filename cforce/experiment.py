@@ -200,10 +200,10 @@ def load_data(config: ml_collections.ConfigDict, *, all_test: bool = False) -> D
 def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
                   prepared_dir: str | os.PathLike | None = None) -> Data:
   """Recordings a run did not see (another rig's, another session's), prepared as the run's data were
-  and all in the test split.
+  (its dataset's parameter record) and all in the test split.
 
   Args:
-    config: the run's (resolved) config; its image size, flow settings and stage parameters apply.
+    config: the run's (resolved) config.
     raw_dir: a folder of recordings (cforce.data.recording format).
     prepared_dir: where the prepared dataset goes; default `<raw_dir>-prepared-s<image_size>` beside it.
   """
@@ -215,6 +215,9 @@ def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
   c.data.dir = str(pathlib.Path(prepared_dir).absolute() if prepared_dir else
                    raw.parent / f'{raw.name}-prepared-s{c.data.image_size}')
   c.data.features_dir = os.path.join(c.data.dir, 'features')
+  params = dataset.dataset_info(ensure_dataset(config.data)).get('params')
+  if params:
+    prepare_lib.prepare_like(raw, c.data.dir, params)
   return load_data(c, all_test=True)
 
 

@@ -36,10 +36,10 @@ examples), `beam` (the Beam path), `build` (the whole dataset).
 """
 
 from cforce.preparation.beam import DEFAULT_BEAM_OPTIONS, beam_options
-from cforce.preparation.build import prepare
+from cforce.preparation.build import prepare, prepare_like
 from cforce.preparation.cache import CACHE_DIR
 from cforce.preparation.compute import compute_example
 from cforce.preparation.params import FORMAT, fingerprint, make_params
 
-__all__ = ['CACHE_DIR', 'DEFAULT_BEAM_OPTIONS', 'FORMAT', 'beam_options', 'compute_example', 'fingerprint',
+__all__ = ['CACHE_DIR', 'DEFAULT_BEAM_OPTIONS', 'FORMAT', 'beam_options', 'compute_example', 'fingerprint', 'prepare_like',
            'make_params', 'prepare']

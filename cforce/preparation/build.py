@@ -187,3 +187,21 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
   if not keep_cache:
     shutil.rmtree(cache, ignore_errors=True)
   return out_dir
+
+
+_GROUPS = ('vibe', 'tvl1', 'tip_angle', 'shape')
+
+
+def prepare_like(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, params: Mapping[str, Any],
+                 **kwargs) -> pathlib.Path:
+  """`prepare` with the parameter record of another dataset (`make_params`, its info's 'params'):
+  recordings prepared exactly as a run's training data were. kwargs: `prepare`'s other options."""
+  stage_names = tuple(params.get('stages', stages_lib.DEFAULT))
+  core = {'image_size', 'flow_stack', 'flow_bound', 'flow_scale', 'seed', 'stages', 'format', *_GROUPS}
+  return prepare(raw_dir, out_dir, image_size=int(params['image_size']), flow_stack=int(params['flow_stack']),
+                 flow_bound=float(params['flow_bound']), flow_scale=float(params['flow_scale']),
+                 seed=int(params.get('seed', 0)),
+                 **{f'{g}_params': dict(params.get(g, {})) for g in _GROUPS},
+                 stage_names=stage_names,
+                 stage_params={k: dict(v) for k, v in params.items() if k not in core} or None, **kwargs)
+
