@@ -77,38 +77,39 @@ def _same_run(a_dir, b_dir):
 
 
 def test_four_devices_and_two_processes_train_what_one_device_trains(tmp_path):
+  """Two epochs on one device, on four, and on two processes, which train the first epoch, stop, and
+  both resume from their checkpoint for the second: the same run every time."""
   data_dir = tinydata.write_tiny_dataset(tmp_path / 'prepared')
   one, four, two = tmp_path / 'one', tmp_path / 'four', tmp_path / 'two'
   procs = [_train(data_dir, one, 2, '--config.train.batch_size=4', '--config.train.devices=1'),
            _train(data_dir, four, 2, '--config.train.batch_size=4', '--config.train.evaluate=False'),
-           *_two_processes(data_dir, two, 2)]
+           *_two_processes(data_dir, two, 1)]
   _wait(procs)
+  # A batch that does not split over the devices is one line, refused before anything is written.
+  uneven = _train(data_dir, tmp_path / 'uneven', 1, '--config.train.batch_size=6')
+  (_, err0), _ = _wait(_two_processes(data_dir, two, 2, '--allow_changes'))
+  assert 'resuming' in err0
+  _, err = uneven.communicate(timeout=300)
+  assert not (tmp_path / 'uneven' / 'config.json').exists()
+  assert uneven.returncode == 2 and err.strip().splitlines() == [
+      'cforce: error: train.batch_size: 6 sequences do not split over 4 devices (train.devices); '
+      'use a multiple of 4'], err
   assert [(r['devices'], r['processes']) for r in _log(one)] == [(1, 1)] * 2
   assert [(r['devices'], r['processes']) for r in _log(four)] == [(4, 1)] * 2  # every device by default
-  assert [(r['devices'], r['processes']) for r in _log(two)] == [(2, 2)] * 2  # one log, from process 0
+  log = _log(two)
+  assert [(r['devices'], r['processes']) for r in log] == [(2, 2)] * 2  # one log, from process 0
+  assert [r['epoch'] for r in log] == [1, 2] and log[-1]['step'] > log[-2]['step']
   _same_run(one, four)
   _same_run(one, two)
 
   # A multi-process job leaves the test-split evaluation to one process afterwards, which reads the
-  # checkpoint the two processes wrote; a batch that does not split over the devices is one line.
+  # checkpoint the two processes wrote.
   assert not (two / 'eval').exists() and (one / 'eval' / 'metrics.json').is_file()
   evaluate = subprocess.Popen([sys.executable, '-m', 'cforce.evaluate', '--workdir', str(two)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-  uneven = _train(data_dir, tmp_path / 'uneven', 1, '--config.train.batch_size=6')
-  _, err = uneven.communicate(timeout=300)
-  assert not (tmp_path / 'uneven' / 'config.json').exists()  # refused before anything is written
-  assert uneven.returncode == 2 and err.strip().splitlines() == [
-      'cforce: error: train.batch_size: 6 sequences do not split over 4 devices (train.devices); '
-      'use a multiple of 4'], err
   _wait([evaluate])
   np.testing.assert_allclose(json.loads((two / 'eval' / 'metrics.json').read_text())['mae'],
                              json.loads((one / 'eval' / 'metrics.json').read_text())['mae'], rtol=1e-5)
-
-  # Both processes resume from their checkpoint for one more epoch.
-  (_, err0), _ = _wait(_two_processes(data_dir, two, 3, '--allow_changes'))
-  assert 'resuming' in err0
-  log = _log(two)
-  assert [r['epoch'] for r in log] == [1, 2, 3] and log[-1]['step'] > log[-2]['step']
 
 
 def test_mesh_size_and_the_distributed_flags_are_checked():
