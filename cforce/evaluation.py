@@ -142,7 +142,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
   data = data or experiment.load_data(config)
   target = data
   if on is not None:
-    target = experiment.external_data(config, on)
+    target = experiment.external_data(config, on, params=data.info.get('params'))
     split = 'external'
   indices = list(target.split.get('test' if on is not None else split))
   if not indices:

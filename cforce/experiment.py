@@ -198,7 +198,8 @@ def load_data(config: ml_collections.ConfigDict, *, all_test: bool = False) -> D
 
 
 def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
-                  prepared_dir: str | os.PathLike | None = None) -> Data:
+                  prepared_dir: str | os.PathLike | None = None, *,
+                  params: Mapping[str, Any] | None = None) -> Data:
   """Recordings a run did not see (another rig's, another session's), prepared as the run's data were
   (its dataset's parameter record) and all in the test split.
 
@@ -206,6 +207,8 @@ def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
     config: the run's (resolved) config.
     raw_dir: a folder of recordings (cforce.data.recording format).
     prepared_dir: where the prepared dataset goes; default `<raw_dir>-prepared-s<image_size>` beside it.
+    params: the run's dataset's parameter record (its info's 'params') when the caller has it; read
+      from the run's dataset otherwise.
   """
   raw = pathlib.Path(raw_dir).absolute()
   if not (raw.is_dir() and recording.list_recordings(raw)):
@@ -215,7 +218,8 @@ def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
   c.data.dir = str(pathlib.Path(prepared_dir).absolute() if prepared_dir else
                    raw.parent / f'{raw.name}-prepared-s{c.data.image_size}')
   c.data.features_dir = os.path.join(c.data.dir, 'features')
-  params = dataset.dataset_info(ensure_dataset(config.data)).get('params')
+  if params is None:
+    params = dataset.dataset_info(ensure_dataset(config.data)).get('params')
   if params:
     prepare_lib.prepare_like(raw, c.data.dir, params)
   return load_data(c, all_test=True)

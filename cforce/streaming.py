@@ -287,6 +287,19 @@ def assess(run: Run, state: Mapping[str, Any], force: np.ndarray) -> Assessment:
   return Assessment(lo, hi, score, flag)
 
 
+def ood_scores(run: Run, frames: Sequence[np.ndarray], meta: Mapping[str, Any], *, background=None,
+               name: str = '') -> tuple[np.ndarray, list[str]]:
+  """(T,) out-of-distribution scores of `frames` streamed through `run` (inf where the tip electrode is
+  not found, the frames the stream doubts most) and their (T,) flags ('' where none)."""
+  state, scores, flags = init(run, frames[0], meta, background=background, name=name), [], []
+  for frame in frames:
+    state, force = step(run, state, frame)
+    a = assess(run, state, force)
+    scores.append(np.inf if a.flag == 'tip_not_found' else a.ood)
+    flags.append(a.flag)
+  return np.asarray(scores, np.float64), flags
+
+
 def csv_row(n: int, t: float, force: np.ndarray, a: Assessment, latency: float) -> list[str]:
   """One row of the stream's CSV (`CSV_HEADER`); the interval and score are empty without a calibration."""
   band = [''] * 4 if a.lo is None else [f'{v:.7f}' for v in (a.lo[0], a.hi[0], a.lo[1], a.hi[1])]

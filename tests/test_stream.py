@@ -208,13 +208,7 @@ def test_a_knocked_camera_is_flagged_unlike_training(recordings, runs):
   shift = np.float32([[1, 0, 0.2 * w], [0, 1, 0.1 * h]])
   frames = [f if t < half else cv2.warpAffine(f, shift, (w, h), borderMode=cv2.BORDER_REPLICATE)
             for t, f in enumerate(rec.frames)]
-  state = streaming.init(loaded, frames[0], rec.meta, background=rec.background, name=rec.name)
-  scores, flags = [], []
-  for f in frames:
-    state, force = streaming.step(loaded, state, f)
-    a = streaming.assess(loaded, state, force)
-    scores.append(np.inf if a.flag == 'tip_not_found' else a.ood)
-    flags.append(a.flag)
+  scores, flags = streaming.ood_scores(loaded, frames, rec.meta, background=rec.background, name=rec.name)
   assert min(scores[half + 1:]) > max(scores[1:half]), scores
   assert all(flags[half + 1:]) and not any(flags[1:half]), flags
 

@@ -56,14 +56,8 @@ def alter(frames: np.ndarray, kind: str, start: int) -> np.ndarray:
 
 def stream_scores(run, rec, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """(T,) scores (inf where the tip electrode is not found) and (T,) flags of `frames` streamed."""
-  state = streaming.init(run, frames[0], rec.meta, background=rec.background, name=rec.name)
-  scores, flags = [], []
-  for frame in frames:
-    state, force = streaming.step(run, state, frame)
-    a = streaming.assess(run, state, force)
-    scores.append(np.inf if a.flag == 'tip_not_found' else a.ood)
-    flags.append(bool(a.flag))
-  return np.asarray(scores), np.asarray(flags)
+  scores, flags = streaming.ood_scores(run, frames, rec.meta, background=rec.background, name=rec.name)
+  return scores, np.asarray([bool(f) for f in flags])
 
 
 def auroc(normal: np.ndarray, unusual: np.ndarray) -> float:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
@@ -48,26 +47,11 @@ POOL_SEED_OFFSET = 700
 
 
 def _demo_config(args, **overrides):
-  """The experiment config of --config (default the demo) with --set and then `overrides` applied."""
-  import importlib.util  # pylint: disable=g-import-not-at-top
-  path, _, arg = args.config.partition(':')
-  spec = importlib.util.spec_from_file_location('experiment_config', ROOT / path if not os.path.isabs(path) else path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  c = mod.get_config(arg) if arg else mod.get_config()
-  given = {}
-  for item in args.set:
-    key, _, value = item.partition('=')
-    given[key] = json.loads(value)
-  for dotted, value in {**given, **overrides}.items():
-    section = c
-    *parents, field = dotted.split('.')
-    for p in parents:
-      section = section[p]
-    if field not in section:
-      raise ConfigError(f'--set / override {dotted}: no such config field')
-    with section.ignore_type():
-      section[field] = value
+  """The experiment config of --config (default the demo) with the --config.FIELD=VALUE overrides of
+  the command line, then `overrides` (dotted field -> value) applied."""
+  from cforce import experiment  # pylint: disable=g-import-not-at-top
+  c = experiment.config_from_file(args.config, args.overrides)
+  c.update_from_flattened_dict(overrides)
   return c
 
 
@@ -294,7 +278,7 @@ def development_note(dev: list[dict], summary: dict, shots, adapt) -> str:
 
 @cli_main
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+  p = argparse.ArgumentParser(prog='robustness', allow_abbrev=False, description=__doc__.split('\n\n')[0])
   p.add_argument('--seeds', default='105,106')
   p.add_argument('--work', default='runs/robustness')
   p.add_argument('--out', default='docs')
@@ -308,15 +292,14 @@ def main(argv=None) -> int:
                  help="train.init_linear of the fine-tuned runs")
   p.add_argument('--no-page', dest='page', action='store_false')
   p.add_argument('--dev_seeds', default='', help='seeds the choices were made on: summarised apart')
-  p.add_argument('--config', default='experiments/demo.py', help='the experiment trained (path[:argument])')
-  p.add_argument('--set', action='append', default=[], metavar='FIELD=JSON',
-                 help='a config override for every run, e.g. data.sim_num_sequences=12')
-  args = p.parse_args(argv)
+  p.add_argument('--config', default=str(ROOT / 'experiments' / 'demo.py'), help='the experiment trained (path[:argument])')
+  from cforce import experiment  # pylint: disable=g-import-not-at-top
+  # --config.FIELD=VALUE beside these flags: an override for every run, e.g. --config.data.sim_num_sequences=12
+  args, args.overrides = experiment.parse_tool_args(p, sys.argv[1:] if argv is None else list(argv))
   args.shots = [int(k) for k in args.shots.split(',')]
   args.adapt = [a for a in args.adapt.split(',') if a]
   if max(args.shots) > args.pool or min(args.shots) < 2:
     raise ConfigError('--shots: each K in 2..--pool (one recording validates)')
-  from cforce import experiment  # pylint: disable=g-import-not-at-top
   experiment.enable_compilation_cache()
   results = [run_seed(args, int(s)) for s in args.seeds.split(',')]
   if not args.page:
