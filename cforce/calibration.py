@@ -1,9 +1,10 @@
 """Calibrated intervals around every estimate, and a score for inputs unlike the training data.
 
-**Intervals: split conformal over whole held-out sequences.** The calibration sequences are the run's
-validation split: the network never trained on them, and frames within a sequence are not
-exchangeable, so calibration takes whole sequences rather than frames from the training ones. Per
-axis a, the interval of a frame is
+**Intervals: split conformal over whole held-out sequences.** Calibration takes whole sequences whose
+estimates came from a network that never trained on them, since frames within a sequence are not
+exchangeable: the run's validation split (interval.calibration 'validation'), or every training
+sequence estimated by a sub-model trained without it ('crossfit', `cforce.crossfit`: 4–5 times as
+many sequences, and none that chose the checkpoint). Per axis a, the interval of a frame is
 
     ŷ_a ± q_a(level) · s_a,     s_a = max(w_a · (1, |ŷ_x|, |ŷ_z|, d), floor_a)
 
@@ -61,6 +62,8 @@ LEVELS = (0.5, 0.8, 0.9, 0.95)  # the nominal levels evaluation reports
 METHODS = ('scaled', 'constant')
 OOD_QUANTILE = 0.99             # of the calibration frames' scores: the flag's threshold
 AXES = ('x', 'z')
+# What a run's interval was calibrated on (interval.calibration), as the summary line names it.
+CALIBRATION_SETS = {'validation': 'validation sequences', 'crossfit': 'out-of-fold training sequences'}
 
 
 def scale_design(pred: np.ndarray, ood: np.ndarray) -> np.ndarray:
@@ -157,10 +160,12 @@ def coverage(model: Mapping[str, Any], pred: np.ndarray, target: np.ndarray, ood
     per = {}
     for lv in levels:
       h = half_width(model, pred, ood, lv)[:, i]
-      covered = float(np.mean(err[:, i] <= h))
+      inside = int(np.sum(err[:, i] <= h))
+      covered = inside / len(err)
       width = float(np.mean(2 * h))
-      # The constant band with that coverage on these very frames: a bound no fixed width can beat.
-      const = 2 * float(np.quantile(err[:, i], covered, method='higher')) if covered > 0 else 0.0
+      # The constant band with that coverage on these very frames, a bound no fixed width can beat:
+      # twice the `inside`-th smallest |error| (the largest error such a band must still hold).
+      const = 2 * float(np.sort(err[:, i])[inside - 1]) if inside else 0.0
       per[str(float(lv))] = {'coverage': covered, 'mean_width': width,
                              'width_over_mae': width / mae if mae > 0 else float('nan'),
                              'constant_width': const}
@@ -201,11 +206,21 @@ def fit_ood(train: Sequence[np.ndarray], calibration: Sequence[np.ndarray]) -> d
   model = _ood_model(x)
   held = [ood_score(model, np.asarray(f, np.float64)) for f in calibration]
   if len(train) >= 3:
-    for i in range(len(train)):
-      rest = np.concatenate([np.asarray(f, np.float64) for j, f in enumerate(train) if j != i])
-      held.append(ood_score(_ood_model(rest), np.asarray(train[i], np.float64)))
+    held += held_out_scores(train, [[i] for i in range(len(train))])
   model['threshold'] = float(np.quantile(np.concatenate(held) if held else ood_score(model, x), OOD_QUANTILE))
   return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in model.items()}
+
+
+def held_out_scores(features: Sequence[np.ndarray], groups: Sequence[Sequence[int]]) -> list[np.ndarray]:
+  """Per sequence of `features` ((T_i, D) each) that `groups` holds, in the groups' order: its (T_i,)
+  scores under the OOD model of the sequences outside its group, as a new sequence would score."""
+  out = []
+  for group in groups:
+    inside = set(group)
+    rest = np.concatenate([np.asarray(f, np.float64) for j, f in enumerate(features) if j not in inside])
+    model = _ood_model(rest)
+    out += [ood_score(model, np.asarray(features[i], np.float64)) for i in group]
+  return out
 
 
 def ood_score(model: Mapping[str, Any], features: np.ndarray) -> np.ndarray:
@@ -249,7 +264,7 @@ def summary(m: Mapping[str, Any]) -> str:
     c = iv['coverage']
     lines.append(
         f"  {100 * iv['level']:.0f} % interval ({iv['method']}, calibrated on {len(iv['calibration_sequences'])} "
-        f"validation sequences): covers " + ', '.join(f"{a.upper()} {100 * c[a][key]['coverage']:.1f} %" for a in AXES) +
+        f"{CALIBRATION_SETS[iv.get('calibration', 'validation')]}): covers " + ', '.join(f"{a.upper()} {100 * c[a][key]['coverage']:.1f} %" for a in AXES) +
         ' of the frames; mean width ' + ', '.join(
             f"{a.upper()} {c[a][key]['mean_width']:.4f} N ({c[a][key]['width_over_mae']:.1f}× MAE; constant band "
             f"with that coverage {c[a][key]['constant_width']:.4f} N)" for a in AXES) +

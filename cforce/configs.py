@@ -47,8 +47,12 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            is split along its sequences, cforce.parallel)
   interval.level           nominal coverage of the per-frame interval written beside every estimate
   interval.method          'scaled' (width follows the estimate), 'constant' or 'off': split-conformal
-                           calibration on the validation sequences (cforce.calibration); the point
-                           estimate is the same under every choice
+                           calibration over whole sequences (cforce.calibration); the point estimate
+                           is the same under every choice
+  interval.calibration     what the interval is calibrated on: 'validation' (the validation
+                           sequences) or 'crossfit' (every training sequence, estimated by one of
+                           interval.crossfit_folds sub-models trained without it, cforce.crossfit:
+                           that many more trainings, once per run)
   sweep.alpha, sweep.beta  the grid of `python -m cforce.sweep`
 """
 
@@ -131,6 +135,8 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.interval = ml_collections.ConfigDict()
   c.interval.level = 0.9            # nominal coverage of the interval in predictions.csv and the stream
   c.interval.method = 'scaled'      # 'scaled' | 'constant' | 'off' (cforce.calibration)
+  c.interval.calibration = 'validation'  # 'validation' | 'crossfit' (cforce.crossfit)
+  c.interval.crossfit_folds = 4     # sub-models of 'crossfit'
 
   c.sweep = ml_collections.ConfigDict()
   c.sweep.alpha = (0.0, 1.0, 10.0, 100.0)
@@ -195,6 +201,9 @@ def small(name: str) -> ml_collections.ConfigDict:
   t.eval_every = 10
   t.early_stopping_patience = 0  # the best validation checkpoint is kept; a few validation
                                  # sequences are too few to stop on
+  # A few validation sequences are also too few to calibrate on: the interval is calibrated on
+  # every training sequence's out-of-fold estimate, at 4 more trainings of a minute or less.
+  c.interval.calibration = 'crossfit'
   return c
 
 

@@ -30,6 +30,7 @@ import csv
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
 from typing import Sequence
 
@@ -39,6 +40,7 @@ import numpy as np
 from cforce import baselines as baselines_lib
 from cforce import calibration as calibration_lib
 from cforce import checkpoint as ckpt_lib
+from cforce import crossfit
 from cforce import experiment
 from cforce import metrics as metrics_lib
 from cforce import plots
@@ -93,29 +95,50 @@ def baseline_predictions(data: experiment.Data, indices: Sequence[int],
   return preds
 
 
-def calibrate(data: experiment.Data, config, predict_fn, variables, step: int,
+def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict_fn, variables, step: int,
               checkpoint: str | int) -> dict:
   """The run's calibration (`cforce.calibration`, saved as RUN/calibration.json): the interval
-  model from the validation sequences' predictions (None when `interval.method` is 'off'), the
-  out-of-distribution model from the training and validation frames, and the training frames' size."""
-  val = list(data.split.val)
+  model (None when `interval.method` is 'off'), the out-of-distribution model from the training and
+  validation frames, and the training frames' size.
+
+  The interval is calibrated on what `interval.calibration` names: 'validation', the run's
+  estimates of its validation sequences; 'crossfit', every training sequence's out-of-fold estimate
+  (`cforce.crossfit`, which trains the sub-models on first use), each with its out-of-distribution
+  score under the model of the sequences its sub-model trained on. With fewer than 2 training
+  sequences crossfit falls back to the validation sequences, and says so."""
+  val, train = list(data.split.val), list(data.split.train)
+  source = config.interval.get('calibration', 'validation')
   intervals, note = None, ''
+  ood = calibration_lib.fit_ood([calibration_lib.ood_features(data.examples[i]) for i in train],
+                                [calibration_lib.ood_features(data.examples[i]) for i in val])
+  cal_idx, preds, oods = val, None, None
   if config.interval.method == 'off':
     note = 'interval.method is off: no intervals'
-  elif not val:
-    note = 'no validation sequences to calibrate an interval on (data.val_fraction): no intervals'
-  ood = calibration_lib.fit_ood([calibration_lib.ood_features(data.examples[i]) for i in data.split.train],
-                                [calibration_lib.ood_features(data.examples[i]) for i in val])
-  if not note:
-    preds = experiment.predict_sequences(predict_fn, variables, data, val, config)
+  elif source == 'crossfit':
+    out_of_fold, folds = crossfit.out_of_fold(config, workdir, data)
+    if folds:
+      cal_idx = [i for f in folds for i in f]
+      preds = [out_of_fold[str(data.examples[i]['name'])] for i in cal_idx]
+      position = {i: j for j, i in enumerate(train)}
+      oods = calibration_lib.held_out_scores([calibration_lib.ood_features(data.examples[i]) for i in train],
+                                             [[position[i] for i in f] for f in folds])
+    else:
+      source, note = 'validation', 'interval.calibration=crossfit needs 2 training sequences: calibrated on validation'
+      print(f'cforce: {note}', file=sys.stderr)
+  if config.interval.method != 'off' and source == 'validation':
+    if val:
+      preds = experiment.predict_sequences(predict_fn, variables, data, val, config)
+      oods = [calibration_lib.ood_score(ood, calibration_lib.ood_features(data.examples[i])) for i in val]
+    else:
+      note = 'no validation sequences to calibrate an interval on (data.val_fraction): no intervals'
+  if preds is not None:
     levels = sorted({*FIGURE_LEVELS, *calibration_lib.LEVELS, float(config.interval.level)})
-    intervals = calibration_lib.fit_intervals(
-        preds, [data.examples[i]['force'] for i in val],
-        [calibration_lib.ood_score(ood, calibration_lib.ood_features(data.examples[i])) for i in val],
-        method=config.interval.method, levels=levels)
+    intervals = calibration_lib.fit_intervals(preds, [data.examples[i]['force'] for i in cal_idx], oods,
+                                              method=config.interval.method, levels=levels)
   return {'intervals': intervals, 'level': float(config.interval.level), 'checkpoint_step': int(step),
-          'checkpoint': str(checkpoint), 'calibration_sequences': [data.examples[i]['name'] for i in val],
-          'ood': ood, 'frame_sizes': data.info.get('frame_sizes'), 'note': note}
+          'checkpoint': str(checkpoint), 'calibration': source,
+          'calibration_sequences': [str(data.examples[i]['name']) for i in cal_idx], 'ood': ood,
+          'frame_sizes': data.info.get('frame_sizes'), 'note': note}
 
 
 def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',
@@ -166,7 +189,7 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
     m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(forces))
     result['baselines'][b] = {k: m[k] for k in ('mae', 'mse', 'rmse', 'mae_pct_range', 'x', 'z')}
   result['ratio'] = {b: result['mae'] / result['baselines'][b]['mae'] for b in columns}
-  cal = calibrate(data, config, predict_fn, variables, step, checkpoint)
+  cal = calibrate(workdir, data, config, predict_fn, variables, step, checkpoint)
   intervals = cal['intervals']
   level = cal['level']
   ood = [calibration_lib.ood_score(cal['ood'], calibration_lib.ood_features(target.examples[i])) for i in indices]
@@ -175,7 +198,8 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
                    'flagged_fraction': float(np.mean(np.concatenate(ood) > cal['ood']['threshold']))}
   if intervals:
     result['interval'] = {
-        'method': intervals['method'], 'level': level, 'calibration_sequences': cal['calibration_sequences'],
+        'method': intervals['method'], 'level': level, 'calibration': cal['calibration'],
+        'calibration_sequences': cal['calibration_sequences'],
         'in_sample': split == 'val',  # calibrated on the very frames it is measured on
         'coverage': calibration_lib.coverage(intervals, np.concatenate(preds), np.concatenate(forces),
                                              np.concatenate(ood), sorted({*calibration_lib.LEVELS, level}))}

@@ -55,6 +55,7 @@ State = dict[str, Any]
 
 SCHEDULES = ('constant', 'warmup_cosine')  # optim.schedule (cforce.training.schedule)
 SPLITS = ('paper', 'kfold')                # data.split (cforce.data.pipeline.make_split)
+CALIBRATIONS = ('validation', 'crossfit')  # interval.calibration (cforce.evaluation.calibrate)
 
 
 def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -91,6 +92,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
       ('data.sim_rig', rig, tuple(sim.rig.NAMED)),
       ('interval.method', c.interval.method, calibration.METHODS + ('off',)),
+      ('interval.calibration', c.interval.calibration, CALIBRATIONS),
   ]
   if m.backbone.variant_flow:
     choices.append(('model.backbone.variant_flow', m.backbone.variant_flow, resnet.VARIANTS))
@@ -106,6 +108,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('loss.alpha', math.isfinite(c.loss.alpha) and c.loss.alpha >= 0, 'a finite number ≥ 0'),
       ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
       ('interval.level', 0 < c.interval.level < 1, 'in (0, 1), a coverage such as 0.9'),
+      ('interval.crossfit_folds', c.interval.crossfit_folds >= 2, '≥ 2'),
       ('data.sim_randomize', not (randomize and rig != 'nominal'),
        f"False with data.sim_rig={rig!r} (randomizing draws every sequence's rig)"),
       ('train.window', not (c.model.geometry_history and c.train.window > 0),

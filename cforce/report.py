@@ -456,8 +456,9 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
       '',
   ]
   page = out / 'results.md'
-  kept = read_section(page, ROBUSTNESS_BEGIN, ROBUSTNESS_END)  # tools/robustness.py's, from other runs
-  atomic_write_text(page, '\n'.join(lines) + (f'\n{ROBUSTNESS_BEGIN}\n{kept}{ROBUSTNESS_END}\n' if kept else ''))
+  # The sections other tools write, from other runs, stay as they are.
+  kept = [(b, e, read_section(page, b, e)) for b, e in MARKED_SECTIONS]
+  atomic_write_text(page, '\n'.join(lines) + ''.join(f'\n{b}\n{k}{e}\n' for b, e, k in kept if k))
   summary = {'seed': args.seed, 'best': best, 'mean_mae': mean_mae, 'baselines': base_mae,
              'comparisons': [{'a': a, 'b': b, **r} for a, b, r in comparisons],
              'curve': curve, 'paper': paper,
@@ -468,6 +469,9 @@ def write_page(args, command: str, configs: dict, results: dict, curve: dict | N
 
 ROBUSTNESS_BEGIN = '<!-- robustness: written by tools/robustness.py -->'
 ROBUSTNESS_END = '<!-- /robustness -->'
+FRESH_BEGIN = '<!-- fresh seeds: written by tools/check_learning.py -->'
+FRESH_END = '<!-- /fresh seeds -->'
+MARKED_SECTIONS = ((FRESH_BEGIN, FRESH_END), (ROBUSTNESS_BEGIN, ROBUSTNESS_END))
 
 
 def read_section(page: pathlib.Path, begin: str, end: str) -> str:
@@ -492,12 +496,15 @@ def write_section(page: pathlib.Path, begin: str, end: str, section: str) -> Non
 
 
 def _calibration_section(nets, results, level: float, args) -> list[str]:
-  method = next(m['interval']['method'] for n in nets for m in results[n]['folds'] if m.get('interval'))
+  iv = next(m['interval'] for n in nets for m in results[n]['folds'] if m.get('interval'))
+  on = ('its validation sequences (`cforce.calibration`: whole sequences, never frames of the training ones)'
+        if iv.get('calibration', 'validation') == 'validation' else
+        'the out-of-fold estimates of its training sequences (`cforce.crossfit`: each by a sub-model that '
+        'did not train on it)')
   return [
       '## Calibrated intervals — every estimate with its interval',
       '',
-      f'Each fold calibrates a *{method}* split-conformal interval on its validation sequences '
-      '(`cforce.calibration`: whole sequences, never frames of the training ones) and is measured on its '
+      f'Each fold calibrates a *{iv["method"]}* split-conformal interval on {on} and is measured on its '
       f'test sequences. The band in the force figures below is the nominal {100 * level:.0f} % interval. '
       '"width / constant band" divides the mean width by the narrowest constant-width band that covers '
       'as many test frames: under 1, the interval is narrower where the estimate is surer. "flagged": '

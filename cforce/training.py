@@ -212,7 +212,10 @@ def _log(workdir: pathlib.Path, writer, record: dict) -> None:
 # it logs, not what a step computes. With a warm-up + cosine schedule the length sets the schedule, so
 # there it may not change either.
 RESUMABLE = ('train.epochs', 'train.steps', 'train.evaluate', 'train.eval_every', 'train.log_train_mae',
-             'train.keep_checkpoints', 'train.early_stopping_patience', 'train.devices')
+             'train.keep_checkpoints', 'train.early_stopping_patience', 'train.devices',
+             # The interval is fitted after training: a finished run rerun with other settings
+             # only evaluates again.
+             'interval.level', 'interval.method', 'interval.calibration', 'interval.crossfit_folds')
 
 
 def _flat(d: Mapping, prefix: str = '') -> dict:

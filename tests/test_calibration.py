@@ -56,7 +56,11 @@ def test_scaled_intervals_find_the_true_scale_and_beat_every_constant_band():
   ideal = 2 * np.log(10) * np.mean(0.001 + 0.08 * np.abs(preds[:, 1]) + 0.005 * scores)  # true scale, 90 %
   assert s['mean_width'] < 1.03 * ideal
   assert s['mean_width'] < 0.97 * s['constant_width']
-  # A constant band is its own narrowest constant band of that coverage.
+  # A constant band is its own narrowest constant band of that coverage, less the slack above the
+  # largest error it holds: twice that error, exactly.
+  h = calibration.half_width(constant, preds, scores, 0.9)[0, 1]
+  err = np.abs(preds[:, 1] - targets[:, 1])
+  assert c['constant_width'] == 2 * err[err <= h].max() <= c['mean_width']
   assert c['mean_width'] == pytest.approx(c['constant_width'], rel=0.02)
 
 

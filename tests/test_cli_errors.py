@@ -60,7 +60,8 @@ def test_a_closed_pipe_ends_a_listing_quietly(tmp_path):
 @pytest.mark.parametrize('field,value', [('optim.schedule', 'foo'), ('model.fusion', 'sum'),
                                          ('model.backbone.variant', 'caffe'), ('data.split', 'random'),
                                          ('loss.kind', 'huber'), ('data.sim_preset', 'big'),
-                                         ('data.sim_rig', 'fisheye'), ('interval.method', 'bootstrap')])
+                                         ('data.sim_rig', 'fisheye'), ('interval.method', 'bootstrap'),
+                                         ('interval.calibration', 'test')])
 def test_an_unknown_choice_is_one_line_naming_the_field_and_its_choices(field, value, tmp_path, capsys):
   from cforce import train  # pylint: disable=g-import-not-at-top
   args = ['cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:lstm_shape'),

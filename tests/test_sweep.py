@@ -87,7 +87,7 @@ c.data.pad_multiple = 40
 c.train.epochs = 2
 config = experiment.resolve_config(c)
 data = experiment.load_data(config)
-points = sweep.grid_points([0.0, 100.0], [1.5, 2.75])[:3]  # 3 points on 4 devices: one pad
+points = sweep.grid_points([0.0, 100.0], [1.5, 2.75])[:3]  # 3 points on 2 devices: one pad
 vm, _ = sweep.fit_grid(config, data, points, vmapped=True, progress=False)
 seq, _ = sweep.fit_grid(config, data, points, vmapped=False, progress=False)
 out = {{'devices': len(jax.devices()), 'auto': sweep.auto_mode(),
@@ -100,19 +100,19 @@ print(json.dumps(out))
 '''
 
 
-def test_vmapped_grid_spread_over_four_devices_equals_sequential(tmp_path):
-  """K = 3 points on 4 CPU devices (the K axis sharded, padded to 4) train what one device trains
+def test_vmapped_grid_spread_over_two_devices_equals_sequential(tmp_path):
+  """K = 3 points on 2 CPU devices (the K axis sharded, padded to 4) train what one device trains
   point by point; with several devices the default is the spread vmapped grid."""
   import os, subprocess  # pylint: disable=g-import-not-at-top,multiple-imports
   data = tinydata.write_tiny_dataset(tmp_path / 'prepared')
   script = _SPREAD_SCRIPT.format(tests=str(ROOT / 'tests'), experiments=str(ROOT / 'experiments'),
                                  data=str(data))
-  env = {**os.environ, 'XLA_FLAGS': '--xla_force_host_platform_device_count=4'}
+  env = {**os.environ, 'XLA_FLAGS': '--xla_force_host_platform_device_count=2'}
   res = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env,
                        cwd=ROOT, timeout=300)
   assert res.returncode == 0, res.stderr[-3000:]
   out = json.loads(res.stdout.strip().splitlines()[-1])
-  assert out['devices'] == 4 and out['auto'] == 'vmapped'
+  assert out['devices'] == 2 and out['auto'] == 'vmapped'
   vm, seq = out['rows']
   assert len(vm) == len(seq) == 3
   for a, b in zip(vm, seq):
