@@ -158,8 +158,10 @@ def small(name: str) -> ml_collections.ConfigDict:
       sequences the recurrent layers memorise them instead of learning the deflection relative to the
       unloaded shape earlier in the sequence. They also read the joints' bending off the tube's edges
       (model.use_links, `cforce.preprocess.links`): on unseen simulator seeds a linear model on the
-      moments alone stays near twice the true-configuration oracle. Flow-only networks get none of
-      this: they see flow alone;
+      moments alone stays near twice the true-configuration oracle. The moments then leave
+      (model.use_moments=False): beside the links reading they only add columns to overfit (the
+      demo's lstm_mfn, 4-fold CV at seeds 107/108: 0.0086/0.0083 N without them, 0.0103/0.0100 N
+      with; the oracle 0.0069/0.0075). Flow-only networks get none of this: they see flow alone;
     * every layer scaled down (the only stream of a single-modality network gets the shape stream's
       sizes), weight decay and dropout: the paper's sizes learn a few dozen sequences by heart;
     * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, for every
@@ -180,6 +182,7 @@ def small(name: str) -> ml_collections.ConfigDict:
   m.backbone.width = 16
   has_shape = 'shape' in m.modalities
   m.use_geometry = m.geometry_history = m.geometry_skip = m.use_links = has_shape
+  m.use_moments = False  # the links reading and the tip angle without the shape moments (docstring)
   m.geometry_skip_init = 'ridge' if has_shape else 'random'
   fused = len(m.modalities) > 1
   m.shape_dense, m.shape_layers = 32, (32, 16)

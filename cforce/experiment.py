@@ -183,18 +183,21 @@ def load_data(config: ml_collections.ConfigDict, *, all_test: bool = False) -> D
            else pipeline.make_split(examples, config.data, config.seed))
   mods = tuple(config.model.modalities)
   geometry, links = bool(config.model.use_geometry), bool(config.model.use_links)
+  use_moments = bool(config.model.use_moments)
   if config.model.backbone.frozen:
     feats = features_lib.load_or_compute(examples, info=info, model_cfg=config.model,
                                      flow_stack=config.data.flow_stack,
                                      cache_dir=config.data.features_dir or os.path.join(data_dir, 'features'),
                                      seed=config.seed)
     items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry,
+                                      moments=use_moments,
                                       links=links)
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
 
   def prepare(example):
     return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry,
+                                    moments=use_moments,
                                     links=links)
 
   return Data(examples, split, examples, prepare, info)
@@ -245,7 +248,8 @@ def data_statistics(data: Data, config) -> dict[str, np.ndarray] | None:
     history_of = ('geometry',) * geometry + ('angle',) * bool(model_cfg.use_angle)
   items = data.items
   if data.prepare is not None:  # images: only angle, force (and moments) are needed, no flow stacking
-    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(model_cfg.use_links))
+    items = {i: pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(model_cfg.use_links),
+                                         moments=bool(model_cfg.use_moments))
              for i in data.split.train}
   return pipeline.input_statistics(items, data.split.train, keys, history_of=history_of)
 
@@ -271,7 +275,8 @@ def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None, *, 
   geometry = bool(m.use_geometry)
   x, y = [], []
   for i in data.split.train:
-    item = pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(m.use_links))
+    item = pipeline.sequence_inputs(data.examples[i], (), geometry=geometry, links=bool(m.use_links),
+                                    moments=bool(m.use_moments))
     cols = ([np.asarray(item['geometry'], np.float64)] if geometry else []) + (
         [np.deg2rad(np.asarray(item['angle'], np.float64))[:, None]] if m.use_angle else [])
     h = history.causal_history(np.concatenate(cols, axis=1))

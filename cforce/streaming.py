@@ -41,11 +41,12 @@ from cforce import calibration as calibration_lib
 from cforce import checkpoint as ckpt_lib
 from cforce import experiment
 from cforce.data import dataset
+from cforce.data import pipeline as pipeline_lib
 from cforce.errors import CheckpointError, ConfigError, RecordingError
 from cforce.models import estimator
 from cforce.models import features as features_lib
 from cforce.models import resnet
-from cforce.preprocess import flow_encoding, moments
+from cforce.preprocess import flow_encoding
 from cforce.preprocess import stages as stages_lib
 
 PREPROCESS_FILE = 'preprocess.json'
@@ -231,10 +232,9 @@ def step(run: Run, state: dict[str, Any], frame: np.ndarray,
   if 'shape' in cfg.model.modalities:
     raw['shape'] = np.asarray(out['shape'])
     batch['angle'] = np.full((1, 1), out['angle'], np.float32)
-    geometry = moments.shape_moments(raw['shape'][None])
-    if cfg.model.use_links:
-      geometry = np.concatenate([geometry, np.asarray(out['links'], np.float32)[None]], axis=-1)
-    batch['geometry'] = geometry[None]
+    batch['geometry'] = pipeline_lib.geometry_inputs(
+        raw['shape'][None], np.asarray(out['links'])[None] if cfg.model.use_links else None,
+        use_moments=cfg.model.use_moments, use_links=cfg.model.use_links)[None]
   else:
     batch['angle'] = np.zeros((1, 1), np.float32)
     batch['geometry'] = np.zeros((1, 1, estimator.geometry_width(cfg.model)), np.float32)

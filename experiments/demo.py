@@ -6,15 +6,17 @@ simulates 40 short sequences of the 'small' preset into data/raw/demo, prepares 
 a quarter of the frame resolution), caches the features of a frozen, narrow ResNet18 (random init, no
 weights to download), trains a scaled-down lstm_mfn and evaluates the best checkpoint on the 2 longest
 + 2 shortest sequences (runs/demo/eval/), beside the median and ridge baselines, with a calibrated
-interval around every estimate (cforce.calibration). About 4 minutes on a 2-core CPU.
+interval around every estimate (cforce.calibration, calibrated on every training sequence's
+out-of-fold estimate: cforce.crossfit). About 5 minutes on a 2-core CPU.
 
 The sizes, inputs and schedule are `cforce.configs.small('lstm_mfn')`. What differs from Table III,
 and why (measured on 48 simulated sequences, 4-fold CV; see README):
-  * the shape moments and the links reading (`cforce.preprocess.links`: the joints' bending read off
-    the tube's sub-pixel edges, and the tissue angle) join the tip angle in the shape stream
-    (model.use_geometry, model.use_links): random-init backbone features carry no usable geometry
-    (a ridge model on them is no better than the median), and the moments alone do not resolve the
-    hundredths of a degree of joint bending that the force shows in;
+  * the links reading (`cforce.preprocess.links`: the joints' bending read off the tube's sub-pixel
+    edges, and the tissue angle) joins the tip angle in the shape stream (model.use_geometry,
+    model.use_links): random-init backbone features carry no usable geometry (a ridge model on them
+    is no better than the median), and the shape moments do not resolve the hundredths of a degree
+    of joint bending that the force shows in; beside the reading they only add inputs to overfit,
+    so they stay out (model.use_moments=False);
   * these enter with their causal history (model.geometry_history: differences to the previous
     frames, the running extremes and the first frame) and reach the output through a linear path
     too (model.geometry_skip), which starts at the ridge fit of the training split

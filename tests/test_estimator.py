@@ -264,6 +264,8 @@ def test_config_errors():
     estimator.build(cfg)
   with pytest.raises(ConfigError, match='model.flow_stack'):
     build('lstm_flow', flow_stack=0)
+  with pytest.raises(ConfigError, match='model.use_moments'):
+    build('lstm_shape', use_geometry=True, use_moments=False)  # no moments and no links: nothing left
   cfg = _tiny_config('lstm_shape', frozen=True)
   net = estimator.build(cfg)
   with pytest.raises(ConfigError, match='frozen'):

@@ -116,3 +116,23 @@ def test_train_sequences_takes_nested_subsets_and_keeps_val_and_test():
   assert subsets[-1].train == full.train
   with pytest.raises(ConfigError, match=f'train_sequences=99: only {len(full.train)} training'):
     pipeline.make_split(ex, _cfg(split='kfold', fold=1, train_sequences=99), seed=3)
+
+
+def test_geometric_inputs_are_the_moments_then_the_links_reading():
+  from cforce.models import estimator  # pylint: disable=g-import-not-at-top
+  from cforce.preprocess import moments  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  shape = rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8)
+  links = rng.normal(size=(5, 4)).astype(np.float32)
+  example = {'shape': shape, 'links': links, 'angle': np.zeros(5, np.float32), 'force': np.zeros((5, 2), np.float32)}
+  both = pipeline.sequence_inputs(example, (), geometry=True, links=True)['geometry']
+  np.testing.assert_array_equal(both, np.concatenate([moments.shape_moments(shape), links], 1))
+  alone = pipeline.sequence_inputs(example, (), geometry=True, links=True, moments=False)['geometry']
+  np.testing.assert_array_equal(alone, links)
+  cfg = estimator.default_model_config('lstm_shape')
+  cfg.use_geometry = cfg.use_links = True
+  assert estimator.geometry_width(cfg) == both.shape[1]
+  cfg.use_moments = False
+  assert estimator.geometry_width(cfg) == alone.shape[1] == 4
+  with pytest.raises(ConfigError, match='model.links|links'):
+    pipeline.sequence_inputs({k: v for k, v in example.items() if k != 'links'}, (), geometry=True, links=True)

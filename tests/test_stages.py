@@ -82,7 +82,7 @@ def test_prepare_writes_a_registered_stage(prepared):
 def test_stream_yields_the_prepared_values_frame_by_frame(prepared):
   """The stream runs the same declaration: its per-frame outputs equal the dataset's, bit for bit."""
   params = dataset.dataset_info(prepared / "ds")["params"]
-  config = ml_collections.ConfigDict({"model": {"modalities": ("shape",), "use_links": False}})
+  config = ml_collections.ConfigDict({"model": {"modalities": ("shape",), "use_links": False, "use_moments": True}})
   run = streaming.Run(workdir=prepared, config=config, params=params, model=None, variables={}, carry0=None,
                    checkpoint_step=0, backbones={},
                    network_step=lambda v, c, b: (np.zeros((1, 1, 2), np.float32), c))

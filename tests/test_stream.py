@@ -145,12 +145,12 @@ def _train(root, runs, network, frozen=True, val_fraction=0.0, **model):
 
 @pytest.fixture(scope='module')
 def runs(recordings, tmp_path_factory):
-  """A frozen-feature MFN with the geometry's history and a validation sequence to calibrate its
-  interval on, and a GRU concat network (both streams, no geometry) without one. An end-to-end
+  """A frozen-feature MFN reading the links without the moments (the small preset's), with the
+  geometry's history and a validation sequence to calibrate its interval on, and a GRU concat network (both streams, no geometry) without one. An end-to-end
   network streams its images the same way; its stepwise equality is tested above."""
   out = tmp_path_factory.mktemp('stream-runs')
-  return {'lstm_mfn': _train(recordings, out, 'lstm_mfn', val_fraction=0.34, use_geometry=True,
-                             geometry_history=True, geometry_skip=True),
+  return {'lstm_mfn': _train(recordings, out, 'lstm_mfn', val_fraction=0.34, use_geometry=True, use_links=True,
+                             use_moments=False, geometry_history=True, geometry_skip=True),
           'gru_concat': _train(recordings, out, 'gru_concat')}
 
 

@@ -227,13 +227,28 @@ def stack_flow(flow: np.ndarray, flow_stack: int) -> np.ndarray:
   return flow_encoding.stack(flow, flow_stack)
 
 
+def geometry_inputs(shape: np.ndarray, links_values: np.ndarray | None, *, use_moments: bool = True,
+                    use_links: bool = False) -> np.ndarray:
+  """(T, G) float32 geometric inputs of T frames: the shape moments of (T, S, S, 3) uint8 `shape`
+  images (`cforce.preprocess.moments`, 6) with `use_moments`, then with `use_links` the links stage's
+  (T, L) reading (`cforce.preprocess.links`: the joints' bending and the tissue angle). Training and
+  the stream both build them here."""
+  parts = []
+  if use_moments:
+    from cforce.preprocess import moments  # pylint: disable=g-import-not-at-top
+    parts.append(moments.shape_moments(shape))
+  if use_links:
+    parts.append(np.asarray(links_values, np.float32).reshape(len(shape), -1))
+  return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
 def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str], *,
                     flow_stack: int = 1,
                     features: Mapping[str, np.ndarray] | None = None,
-                    geometry: bool = False, links: bool = False) -> dict[str, np.ndarray]:
+                    geometry: bool = False, links: bool = False, moments: bool = True) -> dict[str, np.ndarray]:
   """The per-sequence arrays a model reads: modality inputs, `angle` (T,), `force` (T, 2), and with
-  `geometry` the shape moments (T, 6) (`cforce.preprocess.moments`), followed with `links` by the
-  'links' stage's output (T, L) (`cforce.preprocess.links`: the joints' bending and the tissue angle).
+  `geometry` the (T, G) `geometry_inputs` (the shape moments unless `moments` is False, the links
+  reading with `links`).
 
   Images stay uint8 (normalised inside the jitted step); flow is stacked over `flow_stack` steps.
   With `features` ({modality: (T, F) float32}) the cached backbone features replace the images.
@@ -241,13 +256,10 @@ def sequence_inputs(example: Mapping[str, np.ndarray], modalities: Sequence[str]
   out = {'angle': np.asarray(example['angle'], np.float32),
          'force': np.asarray(example['force'], np.float32)}
   if geometry:
-    from cforce.preprocess import moments  # pylint: disable=g-import-not-at-top
-    out['geometry'] = moments.shape_moments(example['shape'])
-    if links:
-      if 'links' not in example:
-        raise ConfigError("model.use_links: the prepared dataset has no 'links' (its pipeline lacks the links "
-                          "stage; prepare it again with the default stages)")
-      out['geometry'] = np.concatenate([out['geometry'], np.asarray(example['links'], np.float32)], axis=-1)
+    if links and 'links' not in example:
+      raise ConfigError("model.use_links: the prepared dataset has no 'links' (its pipeline lacks the links "
+                        "stage; prepare it again with the default stages)")
+    out['geometry'] = geometry_inputs(example['shape'], example.get('links'), use_moments=moments, use_links=links)
   for m in modalities:
     if features is not None:
       out[m] = np.asarray(features[m], np.float32)

@@ -151,6 +151,7 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.use_angle = 'shape' in row['modalities']
   cfg.use_geometry = False  # the shape moments (cforce.preprocess.moments) beside the angle
   cfg.use_links = False  # the joints' bending and the tissue angle (cforce.preprocess.links) after the moments
+  cfg.use_moments = True  # False: the geometric inputs are the links reading alone, without the moments
   cfg.geometry_history = False  # angle and moments with their causal history (cforce.preprocess.history)
   cfg.geometry_skip = False  # a linear path from the geometric inputs to the output
   # where that path starts: 'random' (Flax's initialiser) or 'ridge' (the ridge fit of the training
@@ -176,8 +177,10 @@ SKIP_INITS = ('random', 'ridge')
 
 
 def geometry_width(model_cfg: ml_collections.ConfigDict) -> int:
-  """G of inputs['geometry'] (B, T, G): the 6 shape moments, then the links stage's reading."""
-  return len(moments.NAMES) + (links.num_features() + 1) * bool(model_cfg.use_links)
+  """G of inputs['geometry'] (B, T, G): the 6 shape moments (model.use_moments), then the links
+  stage's reading (model.use_links)."""
+  return (len(moments.NAMES) * bool(model_cfg.use_moments) +
+          (links.num_features() + 1) * bool(model_cfg.use_links))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,6 +282,8 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
   use_links = bool(model_cfg.use_links)
   _check(not use_links or use_geometry, 'use_links', 'the link readings join the shape moments: needs '
          'model.use_geometry')
+  _check(bool(model_cfg.use_moments) or use_links or not use_geometry, 'use_moments',
+         'False leaves the geometric inputs empty without model.use_links')
   geometry_history = bool(model_cfg.geometry_history)
   geometry_skip = bool(model_cfg.geometry_skip)
   _check(model_cfg.geometry_skip_init in SKIP_INITS, 'geometry_skip_init',
