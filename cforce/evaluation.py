@@ -107,10 +107,10 @@ def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict
   score under the model of the sequences its sub-model trained on. With fewer than 2 training
   sequences crossfit falls back to the validation sequences, and says so."""
   val, train = list(data.split.val), list(data.split.train)
-  source = config.interval.get('calibration', 'validation')
+  source = config.interval.calibration
   intervals, note = None, ''
-  ood = calibration_lib.fit_ood([calibration_lib.ood_features(data.examples[i]) for i in train],
-                                [calibration_lib.ood_features(data.examples[i]) for i in val])
+  features = {i: calibration_lib.ood_features(data.examples[i]) for i in train + val}
+  ood = calibration_lib.fit_ood([features[i] for i in train], [features[i] for i in val])
   cal_idx, preds, oods = val, None, None
   if config.interval.method == 'off':
     note = 'interval.method is off: no intervals'
@@ -120,15 +120,14 @@ def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict
       cal_idx = [i for f in folds for i in f]
       preds = [out_of_fold[str(data.examples[i]['name'])] for i in cal_idx]
       position = {i: j for j, i in enumerate(train)}
-      oods = calibration_lib.held_out_scores([calibration_lib.ood_features(data.examples[i]) for i in train],
-                                             [[position[i] for i in f] for f in folds])
+      oods = calibration_lib.held_out_scores([features[i] for i in train], [[position[i] for i in f] for f in folds])
     else:
       source, note = 'validation', 'interval.calibration=crossfit needs 2 training sequences: calibrated on validation'
       print(f'cforce: {note}', file=sys.stderr)
   if config.interval.method != 'off' and source == 'validation':
     if val:
       preds = experiment.predict_sequences(predict_fn, variables, data, val, config)
-      oods = [calibration_lib.ood_score(ood, calibration_lib.ood_features(data.examples[i])) for i in val]
+      oods = [calibration_lib.ood_score(ood, features[i]) for i in val]
     else:
       note = 'no validation sequences to calibrate an interval on (data.val_fraction): no intervals'
   if preds is not None:
