@@ -85,6 +85,19 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
   return jax.tree_util.tree_map(put, tree)
 
 
+def agree(tree: Any) -> Any:
+  """Process 0's values of a host pytree, on every process (with one process, the tree itself).
+
+  What each process computes from the same data before the first step (input statistics, the
+  linear path's ridge start) can differ in its last bits between processes, whose thread pools
+  split float reductions differently; an array replicated over the mesh must hold one value.
+  A collective: every process calls it at the same point."""
+  if jax.process_count() == 1:
+    return tree
+  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  return multihost_utils.broadcast_one_to_all(jax.tree_util.tree_map(np.asarray, tree))
+
+
 def describe(mesh: Mesh) -> dict[str, Any]:
   """What a run records about where it trained: device count and kind, processes."""
   d = mesh.devices.ravel()[0]

@@ -471,7 +471,7 @@ def _train(config, workdir: pathlib.Path, data, allow_changes: bool) -> tuple[St
   if primary:
     _truncate_log(workdir, int(progress['epoch_logged']))
   where = parallel.describe(mesh)
-  state = parallel.replicate(state, mesh)
+  state = parallel.replicate(parallel.agree(state), mesh)
 
   # --- the update step: one jit over the mesh, the state replicated, batches split along sequences
   step_fn = jax.jit(make_train_step(model, tx, config, telemetry=True), donate_argnums=0,

@@ -134,3 +134,26 @@ def test_a_process_whose_peers_never_join_stops_with_one_line(tmp_path):
   assert 'waiting up to 3 s for the others' in lines[0]
   assert lines[-1].startswith('cforce: error: localhost:') and 'not every process of the job joined within 3 s' in lines[-1]
   assert not any('stack trace' in l for l in lines)
+
+
+_AGREE = '''
+import sys
+import numpy as np
+from cforce import parallel
+pid = int(sys.argv[2])
+parallel.initialize(sys.argv[1], num_processes=2, process_id=pid)
+tree = {'stats': np.full(3, 1.0 + pid * 1e-7, np.float32), 'step': np.int32(5 + pid)}
+out = parallel.agree(tree)
+print(repr(out['stats'].tolist()), int(out['step']))
+'''
+
+
+def test_every_process_starts_from_process_0s_values():
+  """Values computed on each process (the input statistics, the ridge start) can differ in their last
+  bits; `agree` gives every process process 0's, so that replicating them is legal."""
+  port = _free_port()
+  env = {**{k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}, 'JAX_PLATFORMS': 'cpu'}
+  procs = [subprocess.Popen([sys.executable, '-c', _AGREE, f'localhost:{port}', str(i)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT) for i in range(2)]
+  outs = [out.strip().splitlines()[-1] for out, _ in _wait(procs)]  # gloo has its own lines before
+  assert outs == ['[1.0, 1.0, 1.0] 5'] * 2, outs
