@@ -100,6 +100,50 @@ def test_truth_tip_axis_matches_rendered_electrode(recs):
       assert d.min() < 2.0 and d.max() < 4.6 / rec.meta["mm_per_px"]
 
 
+def _straight_catheter(heading_deg: float, tip_xy: tuple[float, float], mm_per_px: float) -> np.ndarray:
+  """A straight (6, 2) world-mm joint chain ending at tip_xy, its proximal direction at heading_deg."""
+  a = math.radians(heading_deg)
+  back = np.array([math.cos(a), math.sin(a)])
+  arcs = np.array([34.5, 31.5, 25.5, 13.5, 4.5, 0.0])  # sheath exit, base, J1, J2, J3, tip end
+  return np.asarray(tip_xy)[None, :] + arcs[:, None] * back[None, :]
+
+
+def test_electrode_edges_are_linear_in_coverage_and_read_to_a_tenth_of_a_degree():
+  """Where no tube lies beneath, an edge pixel of the tip electrode is metal and background mixed by
+  its coverage, as a camera integrates it. Mixed with the tube's colour instead, its rim darkens by
+  the square of the coverage and the edges lock to the pixel grid: near the image axes the
+  electrode's axis then reads up to ~0.7 deg off (seen at -1.34 deg), and within 0.2 deg here."""
+  from cforce.preprocess import links, tip_angle  # pylint: disable=g-import-not-at-top
+  mm_per_px, background = 0.088, 140.0
+  errors = []
+  for heading in np.arange(-2.0, 2.01, 0.25):
+    for shift in (0.0, 0.37):
+      joints = _straight_catheter(heading, (19.5 + shift * mm_per_px, -22.2 - shift * mm_per_px), mm_per_px)
+      cath = render.render_catheter(joints, heading, mm_per_px)
+      alone = (cath.electrode > 0.02) & (cath.electrode < 0.98) & (cath.alpha <= cath.electrode + 1e-6)
+      assert alone.sum() > 50
+      # Metal is the brightest colour the electrode has: no darker tube colour in its rim.
+      assert (cath.rgb[alone] >= np.asarray([188.0, 188.0, 182.0]) - 1e-3).all()
+      np.testing.assert_allclose(cath.alpha[alone], cath.electrode[alone], atol=1e-6)
+      img = np.full((render.HEIGHT, render.WIDTH, 3), background, np.float32)
+      x0, y0, x1, y1 = cath.box
+      a = cath.alpha[..., None]
+      img[y0:y1, x0:x1] = a * cath.rgb + (1 - a) * img[y0:y1, x0:x1]
+      frame = np.rint(img).astype(np.uint8)
+      tip = tip_angle.tip_angle(frame, 0.0, mm_per_px)
+      gray = links.gray_of(frame)
+      centroid = np.asarray(tip.centroid_xy, np.float64)
+      direction = links.proximal_direction(gray, centroid, float(tip.axis_deg), mm_per_px)
+      edges = links.electrode_axis(gray, centroid, direction, mm_per_px)
+      moments = math.atan2(-direction[1], direction[0])
+      errors.append([math.degrees(links._wrap(a - math.radians(heading)))
+                     for a in (edges, moments, moments + 0.5 * links._wrap(edges - moments))])
+  errors = np.abs(errors)
+  print('electrode axis error (deg), max / median of edges, moments, their mean:',
+        errors.max(0).round(3), np.median(errors, 0).round(3))
+  assert (errors.max(0) < 0.25).all() and (np.median(errors, 0) < 0.08).all()  # seen 0.20 / 0.07 at worst
+
+
 def test_brightness_budget(recs):
   """The tip electrode is bright everywhere; nothing else bright unless on the border or metal."""
   for rec in recs:

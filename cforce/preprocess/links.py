@@ -333,7 +333,8 @@ def read(frame: np.ndarray, centroid_xy, axis_deg: float, valid: bool, tissue_an
     enough = inside.sum() * FINE_STEP_MM >= MIN_COVERAGE * (hi - lo)
     angles.append(line_orientation(points[inside]) if enough else math.nan)
   # The electrode's axis: the mean of its moments' axis (tip_angle) and the line through its edges,
-  # whose errors are independent (each ~0.05-0.1 deg median on simulated frames, the mean ~0.05).
+  # whose errors are independent (on simulated frames 0.05 and 0.09 deg median, 0.09 and 0.12 deg
+  # rms; the mean 0.05 and 0.07).
   moments_axis = math.atan2(-d[1], d[0])
   edges_axis = electrode_axis(gray, c, d, mm_per_px)
   if not math.isnan(edges_axis):

@@ -18,12 +18,15 @@ Pipeline (the paper's §II-C):
   7. orientation of the ellipse with the same second moments; theta = atan2(-dy, dx) of its major
      axis (x right, y down, counter-clockwise positive on screen), folded into (-90, 90]. By default
      the moments weight each pixel of the kept electrode and its 1-pixel rim by its estimated
-     coverage, clip((gray - lo) / (hi - lo), 0, 1) with `edge_ramp = (lo, hi)` the gray levels of the
-     scene around the electrode and of fully covered metal. The binary mask of a ~45 x 23 px electrode
-     has a staircase rim that tilts its moments by up to ~1.5 deg near the image axes; the coverage
-     weights recover the antialiased edge (on simulated frames: 99 % of frames within 1 deg instead of
-     96 %, median error 0.26 instead of 0.35 deg). `edge_ramp=None` gives the paper's moments of the
-     binary region (MATLAB regionprops);
+     coverage, clip((gray - bg) / (hi - bg), 0, 1), with hi = `edge_ramp[1]` the gray level of fully
+     covered metal and bg each pixel's scene level: the mean of the ring 2-3 px outside the
+     electrode nearby (`local_background`; `edge_ramp[0]` where there is none). The binary mask of a
+     ~45 x 23 px electrode has a staircase rim that tilts its moments by up to ~2 deg near the image
+     axes; the coverage weights recover the antialiased edge, and the local scene level keeps a
+     light backdrop's rim from weighing in (tests/test_tip_angle.py, two simulated sequences near
+     the horizontal: median error 0.03 deg and at most 0.21 deg, against 0.23 deg and 1.95 deg for
+     the binary region). `edge_ramp=None` gives the paper's moments of the binary region (MATLAB
+     regionprops);
   8. angle relative to the tissue: wrap(theta - tissue_angle_deg) into (-90, 90].
 
 Structuring-element sizes are derived from `mm_per_px` outside the jitted core, so sequences whose
@@ -44,9 +47,12 @@ ELECTRODE_WIDTH_MM = 2.0
 ELECTRODE_LENGTH_MM = 4.0
 CLOSING_MM = 0.3
 PROBE_FRACTION = 0.9
-# Gray levels: the scene around the electrode, fully covered metal (cforce.data.sim's brightness budget:
-# backdrop and phantom <~150 with the phantom's centre near 124, metal >~180).
+# Gray levels: the scene around the electrode where none is seen nearby, fully covered metal
+# (cforce.data.sim's brightness budget: backdrop and phantom <~150 with the phantom's centre near 124,
+# metal >~180).
 EDGE_RAMP = (120.0, 200.0)
+DARK_LEVEL = 100.0      # below it a pixel next to the electrode is the tube, not the scene
+BACKGROUND_WINDOW = 9   # px: the neighbourhood over which a rim pixel's scene level is averaged
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +130,18 @@ def electrode_mask(frame: jax.Array, *, closing_px: int, probe_px: int, threshol
   return morphology.largest_marked_component(probed, closed)
 
 
+def local_background(g: jax.Array, mask: jax.Array, default: float) -> jax.Array:
+  """(H, W) float32: each pixel's scene level, the mean gray of the ring 2-3 px outside `mask`
+  within BACKGROUND_WINDOW px of it, dark pixels (the tube, below DARK_LEVEL) left out; `default`
+  where the window holds none of the ring."""
+  ring = morphology.dilate(mask, (7, 7)) & ~morphology.dilate(mask, (3, 3)) & (g > DARK_LEVEL)
+  w = ring.astype(jnp.float32)
+  k = (BACKGROUND_WINDOW, BACKGROUND_WINDOW)
+  total = jax.lax.reduce_window(g * w, 0.0, jax.lax.add, k, (1, 1), 'SAME')
+  count = jax.lax.reduce_window(w, 0.0, jax.lax.add, k, (1, 1), 'SAME')
+  return jnp.where(count > 0, total / jnp.maximum(count, 1.0), default)
+
+
 @functools.partial(jax.jit, static_argnames=('closing_px', 'probe_px', 'threshold', 'edge_ramp'))
 def _measure(frame, tissue_angle_deg, *, closing_px, probe_px, threshold, edge_ramp):
   mask = electrode_mask(frame, closing_px=closing_px, probe_px=probe_px, threshold=threshold)
@@ -131,8 +149,10 @@ def _measure(frame, tissue_angle_deg, *, closing_px, probe_px, threshold, edge_r
   if edge_ramp is None:
     weights = mask
   else:
+    g = gray(frame)
     lo, hi = edge_ramp
-    coverage = jnp.clip((gray(frame) - lo) / (hi - lo), 0.0, 1.0)
+    bg = local_background(g, mask, lo)
+    coverage = jnp.clip((g - bg) / jnp.maximum(hi - bg, 1.0), 0.0, 1.0)
     weights = jnp.where(morphology.dilate(mask, (3, 3)), coverage, 0.0)
   theta, _, centroid = orientation_deg(weights)
   area = jnp.sum(mask, dtype=jnp.int32)

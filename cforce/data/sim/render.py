@@ -13,7 +13,9 @@ The scene has four layers, back to front:
      centreline (signed distance to the electrode's outline), so their edges sit where the geometry
      puts them at any orientation and sub-pixel phase, as a camera images them; rasterising the tube
      as an antialiased thick line instead tilts straight stretches by a few hundredths of a degree,
-     the size of the joint motions the force shows in;
+     the size of the joint motions the force shows in. A pixel shows the electrode over the part of
+     it the electrode covers and the tube over the rest of the tube's part, so that a pixel on any
+     edge is linear in its coverage, as a camera integrates it;
   4. the static sheath, entering from the right border, which hides the catheter inside it.
 Then a slow global illumination drift (gain within ±1.5 %) and Gaussian sensor noise (σ = 2 levels,
 truncated at ±2.9σ).
@@ -404,21 +406,31 @@ def render_catheter(joints: np.ndarray, shaft_angle_deg: float, mm_per_px: float
   corner = (u > half_l - rc) & (v > half_w - rc)
   sdf = np.where(corner, np.hypot(u - (half_l - rc), v - (half_w - rc)) - rc, box)
   electrode = np.clip(0.5 - sdf / mm_per_px, 0.0, 1.0)
-  rings = np.zeros((h, w), np.float32)
+  rings = np.zeros((h, w), np.float32)  # the fraction of the tube's cover that is ring metal
   for r0, r1 in rig.rings_from_tip_mm:
     sub = _arc_slice(curve, s_from_tip, r0, r1)[::-1]
-    band = fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02)).astype(np.float32) / 255.0
-    rings = np.maximum(rings, np.minimum(band, tube))
-  alpha = np.maximum(tube, electrode).astype(np.float32)
-  metal = np.maximum(electrode, rings).astype(np.float32)
+    rings = np.maximum(rings, fill(_band_polygon(sub, 0.5 * TUBE_MM + 0.02)).astype(np.float32) / 255.0)
 
-  # Cylindrical shading from the distance to the tube's (or the electrode's) axis.
-  off = np.clip(np.where(electrode > 0, v / mm_per_px, d_tube) / r_px, 0.0, 1.0)
-  nz = np.sqrt(1.0 - off * off)[..., None]
-  tube_rgb = np.asarray(rig.tube_rgb, np.float32) * (0.55 + 0.45 * nz) + _TUBE_SPEC * nz ** 10
-  metal_rgb = _METAL_RGB + _METAL_SPEC * nz ** 3
-  m = metal[..., None]
-  rgb = tube_rgb * (1 - m) + metal_rgb * m
+  # Cylindrical shading from the distance to the tube's axis, and to the electrode's.
+  def normal_z(dist_px):
+    off = np.clip(dist_px / r_px, 0.0, 1.0)
+    return np.sqrt(1.0 - off * off)[..., None]
+
+  nz_tube, nz_electrode = normal_z(d_tube), normal_z(v / mm_per_px)
+  tube_rgb = np.asarray(rig.tube_rgb, np.float32) * (0.55 + 0.45 * nz_tube) + _TUBE_SPEC * nz_tube ** 10
+  ring = rings[..., None]
+  tube_rgb = tube_rgb * (1 - ring) + (_METAL_RGB + _METAL_SPEC * nz_tube ** 3) * ring
+  electrode_rgb = _METAL_RGB + _METAL_SPEC * nz_electrode ** 3
+  # Each pixel shows the electrode over the part e of it that the electrode covers and the tube over
+  # the part of the tube's cover t beyond that (the tube runs into the electrode: near their shared
+  # edges the one footprint holds the other), so that a pixel on any edge is linear in the coverage,
+  # as a camera integrates it. Mixing the two colours by coverage instead darkens the electrode's rim
+  # by the square of its coverage and locks its edges to the pixel grid (tenths of a degree of axis
+  # near the image axes).
+  e, t = electrode[..., None], tube[..., None]
+  premultiplied = e * electrode_rgb + np.maximum(t - e, 0.0) * tube_rgb
+  alpha = np.maximum(e, t)[..., 0].astype(np.float32)
+  rgb = premultiplied / np.maximum(alpha, 1e-6)[..., None]
   return CatheterImage(box=(x0, y0, x1, y1), rgb=rgb.astype(np.float32), alpha=alpha,
                        electrode=electrode.astype(np.float32))
 
