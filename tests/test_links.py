@@ -2,6 +2,7 @@
 exactly, and off simulated frames against the simulator's joint chain."""
 
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -133,7 +134,7 @@ def test_true_reading_of_a_known_chain():
 
 def test_simulated_frames_against_the_true_joint_chain(tmp_path):
   """On the simulator's frames (its own renderer: shading, rings, phantom, sheath) the edge-read
-  windows are within 0.05° of the true links (median), the electrode's bend within 0.3°."""
+  windows are within 0.05° of the true links (median), the electrode's bend within 0.08°."""
   sim.simulate_dataset(tmp_path, 2, 7, 'small', progress=False)
   errors, found = [], []
   for path in recording.list_recordings(tmp_path):
@@ -147,7 +148,11 @@ def test_simulated_frames_against_the_true_joint_chain(tmp_path):
   errors, found = np.array(errors), np.array(found)
   assert found.mean(axis=0).min() >= 0.9
   median = np.nanmedian(errors, axis=0)
-  assert median[0] < 0.3 and median[1] < 0.05 and median[2] < 0.05, median
+  print("links reading, median |error| (deg):", median.round(4), "95th percentile:", np.nanpercentile(errors, 95, axis=0).round(4))
+  # Seen: the electrode's bend 0.055 deg median, 0.21 deg at the 95th percentile (0.087 and 0.65 while
+  # the renderer darkened the electrode's rim and locked its edges to the pixel grid).
+  assert median[0] < 0.08 and median[1] < 0.05 and median[2] < 0.05, median
+  assert np.nanpercentile(errors[:, 0], 95) < 0.4
 
 
 def test_the_stage_reads_the_catheter_its_parameters_name():
@@ -172,3 +177,21 @@ def test_the_stage_reads_the_catheter_its_parameters_name():
     ctx.params = {'links': bad}
     with pytest.raises(ConfigError, match=match):
       stages._links_init(ctx)  # pylint: disable=protected-access
+
+
+def test_the_shape_probe_scores_every_entry_of_the_reading():
+  """tools/probe_shape.py's readout error covers all K + 1 entries of `links.read`, over the frames
+  where each was read."""
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'probe_shape.py'
+  spec = importlib.util.spec_from_file_location('probe_shape', path)
+  probe = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(probe)
+  k = links.num_features()
+  true = np.zeros((4, k))
+  got = np.radians(np.array([[0.1, 0.02, 0.01], [0.3, 0.04, 0.03], [9.0, 0.02, 0.01], [0.1, 0.02, 0.05]]))
+  ok = np.ones((4, k), bool)
+  ok[2, 0] = False  # a frame whose electrode bend was not read: its value is not an error
+  out = probe.links_readout_error([{'links': got, 'links_true': true, 'links_ok': ok}])
+  np.testing.assert_allclose(out['median deg'], [0.1, 0.02, 0.02], atol=1e-6)
+  assert out['read fraction'] == [0.75, 1.0, 1.0]

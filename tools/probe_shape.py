@@ -139,9 +139,9 @@ def cross_validate(readings: Sequence[Mapping], folds: int) -> dict[str, float]:
 def links_readout_error(readings: Sequence[Mapping]) -> dict[str, list[float]]:
   """Median and 95th-percentile |error| (deg) of each links entry against the true joint chain, over
   the frames where it was read."""
-  got = np.concatenate([r['links'][:, :-1] for r in readings])
+  got = np.concatenate([r['links'] for r in readings])
   true = np.concatenate([r['links_true'] for r in readings])
-  ok = np.concatenate([r['links_ok'][:, :-1] for r in readings])
+  ok = np.concatenate([r['links_ok'] for r in readings])
   err = np.where(ok, np.abs(np.degrees(got - true)), np.nan)
   return {'median deg': [round(float(v), 4) for v in np.nanmedian(err, 0)],
           'p95 deg': [round(float(v), 3) for v in np.nanpercentile(err, 95, 0)],
