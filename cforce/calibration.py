@@ -18,10 +18,13 @@ multiplier `q_a(level)` is the conformal quantile of |error| / s over the calibr
 geometry, so the interval is causal and the stream computes what evaluation does; the point estimate
 is never touched.
 
-Measured on docs/results.md's runs (three networks × 4 folds, 5 calibration sequences each): the
-scaled interval is 3.5 % narrower than the narrowest constant band with its coverage; with |ŷ| alone
-3.2 %, with the score alone 0.6 %, log-linear scales were wider than constant. About half the
-variance of |error| lies between sequences, which no per-frame scale sees.
+Measured, as the mean width over the narrowest constant band with the same coverage on the test
+frames: when this design was chosen, on docs/results.md's runs of that time (three networks × 4
+folds, 5 calibration sequences each), 0.965 (|ŷ| alone 0.968, the score alone 0.994; log-linear
+scales were wider than constant). On today's page the ten networks span 0.90–1.09; for the demo at
+two fresh seeds, calibrated by crossfit, X 1.04 / 1.05 and Z 1.04 / 1.25 (README). Once the estimate
+is near the true-configuration oracle, most of its error is a per-sequence offset (about half the
+variance of |error| lies between sequences), which no per-frame scale sees.
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test
