@@ -127,3 +127,22 @@ def test_tip_angle_matches_the_simulator(simulated):
   assert (coverage <= 0.3).mean() >= 0.99 and np.median(coverage) < 0.06
   # The paper's binary region, at its raster floor (seen 0.23 deg median, 93 % within 1.5 deg).
   assert (binary <= 1.5).mean() >= 0.9 and np.median(binary) > 3 * np.median(coverage)
+
+
+def test_local_background_is_the_ring_mean_nearby():
+  """Each pixel's scene level is the mean of the ring 2-3 px outside the electrode within the window
+  around it, tube-dark pixels left out (against OpenCV's box filter), the default where there is none."""
+  from cforce.preprocess import morphology  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  g = rng.uniform(60.0, 160.0, (60, 80)).astype(np.float32)
+  mask = np.zeros((60, 80), bool)
+  mask[20:35, 15:50] = True
+  got = np.asarray(tip_angle.local_background(jnp.asarray(g), jnp.asarray(mask), 120.0))
+  ring = (np.asarray(morphology.dilate(jnp.asarray(mask), (7, 7))) & ~np.asarray(morphology.dilate(jnp.asarray(mask), (3, 3)))
+          & (g > tip_angle.DARK_LEVEL)).astype(np.float32)
+  k = (tip_angle.BACKGROUND_WINDOW, tip_angle.BACKGROUND_WINDOW)
+  total = cv2.boxFilter(g * ring, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+  count = cv2.boxFilter(ring, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+  want = np.where(count > 0.5, total / np.maximum(count, 1.0), 120.0)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+  assert (got[:5, :5] == 120.0).all() and (count > 0.5).sum() > 500

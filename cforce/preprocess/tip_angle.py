@@ -136,9 +136,12 @@ def local_background(g: jax.Array, mask: jax.Array, default: float) -> jax.Array
   where the window holds none of the ring."""
   ring = morphology.dilate(mask, (7, 7)) & ~morphology.dilate(mask, (3, 3)) & (g > DARK_LEVEL)
   w = ring.astype(jnp.float32)
-  k = (BACKGROUND_WINDOW, BACKGROUND_WINDOW)
-  total = jax.lax.reduce_window(g * w, 0.0, jax.lax.add, k, (1, 1), 'SAME')
-  count = jax.lax.reduce_window(w, 0.0, jax.lax.add, k, (1, 1), 'SAME')
+
+  def box_sum(x):  # separable: a column sum, then a row sum (2k adds a pixel instead of k²)
+    x = jax.lax.reduce_window(x, 0.0, jax.lax.add, (BACKGROUND_WINDOW, 1), (1, 1), 'SAME')
+    return jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, BACKGROUND_WINDOW), (1, 1), 'SAME')
+
+  total, count = box_sum(g * w), box_sum(w)
   return jnp.where(count > 0, total / jnp.maximum(count, 1.0), default)
 
 
