@@ -160,8 +160,9 @@ def small(name: str) -> ml_collections.ConfigDict:
       (model.use_links, `cforce.preprocess.links`): on unseen simulator seeds a linear model on the
       moments alone stays near twice the true-configuration oracle. The moments then leave
       (model.use_moments=False): beside the links reading they only add columns to overfit (the
-      demo's lstm_mfn, 4-fold CV at seeds 107/108: 0.0086/0.0083 N without them, 0.0103/0.0100 N
-      with; the oracle 0.0069/0.0075). Flow-only networks get none of this: they see flow alone;
+      demo's lstm_mfn, 4-fold CV at seeds 107/108, with the renderer before its electrode fix:
+      0.0086/0.0083 N without them, 0.0103/0.0100 N with; the oracle 0.0069/0.0075). Flow-only
+      networks get none of this: they see flow alone;
     * every layer scaled down (the only stream of a single-modality network gets the shape stream's
       sizes), weight decay and dropout: the paper's sizes learn a few dozen sequences by heart;
     * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, for every

@@ -190,15 +190,13 @@ def load_data(config: ml_collections.ConfigDict, *, all_test: bool = False) -> D
                                      cache_dir=config.data.features_dir or os.path.join(data_dir, 'features'),
                                      seed=config.seed)
     items = [pipeline.sequence_inputs(e, mods, features={m: feats[m][i] for m in mods}, geometry=geometry,
-                                      moments=use_moments,
-                                      links=links)
+                                      moments=use_moments, links=links)
              for i, e in enumerate(examples)]
     return Data(examples, split, items, None, info)
 
   def prepare(example):
     return pipeline.sequence_inputs(example, mods, flow_stack=config.data.flow_stack, geometry=geometry,
-                                    moments=use_moments,
-                                    links=links)
+                                    moments=use_moments, links=links)
 
   return Data(examples, split, examples, prepare, info)
 
