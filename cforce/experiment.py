@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import pathlib
@@ -126,13 +127,28 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
 
   When data.dir holds no complete dataset: simulate recordings into data.raw_dir (if that holds
   none) with the `sim_preset`, `sim_seed` and `sim_num_sequences` of the config, then prepare them at
-  `image_size` with `flow_stack`, TV-L1 at `flow_scale` of the frame resolution.
+  `image_size` with `flow_stack`, TV-L1 at `flow_scale` of the frame resolution. A complete dataset
+  that an earlier cforce prepared (another `cforce.preparation.FORMAT`) is prepared again from
+  data.raw_dir, and simulated recordings of an earlier simulator are named on stderr
+  (`warn_stale_simulation`): neither is reused without a word.
   """
   out = pathlib.Path(data_cfg.dir)
-  if dataset.is_complete(out):
-    return out
   raw = pathlib.Path(data_cfg.raw_dir)
-  if not (raw.is_dir() and recording.list_recordings(raw)):
+  have_raw = raw.is_dir() and bool(recording.list_recordings(raw))
+  if have_raw:
+    warn_stale_simulation(raw)
+  if dataset.is_complete(out):
+    made_by = dataset.dataset_info(out).get('params', {}).get('format')
+    if made_by == prepare_lib.FORMAT:
+      return out
+    if not have_raw:
+      print(f'cforce: WARNING: {out} was prepared by an earlier cforce (format {made_by}; this one writes '
+            f'{prepare_lib.FORMAT}) and {raw} holds no recordings to prepare again: using it as it is',
+            file=sys.stderr, flush=True)
+      return out
+    print(f'cforce: {out} was prepared by an earlier cforce (format {made_by}; this one writes '
+          f'{prepare_lib.FORMAT}): preparing it again', file=sys.stderr, flush=True)
+  if not have_raw:
     rig, randomize = data_cfg.get('sim_rig', 'nominal'), bool(data_cfg.get('sim_randomize', False))
     print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
           f'(seed {data_cfg.sim_seed}, {"randomized" if randomize else rig} rig) there', file=sys.stderr, flush=True)
@@ -146,6 +162,25 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
                       stage_params={'links': links.to_dict() if hasattr(links, 'to_dict') else dict(links)}
                       if links else None)
   return out
+
+
+def warn_stale_simulation(raw: pathlib.Path) -> bool:
+  """Says, in one line on stderr, when the recordings in `raw` were simulated by an earlier cforce
+  (meta.json 'simulator_version' other than `sim.VERSION`): the same seed now gives other frames, so
+  figures measured on them are not this version's. Returns whether it did."""
+  stale = []
+  for p in recording.list_recordings(raw):
+    try:
+      meta = json.loads((p / recording.META).read_text())
+    except (OSError, ValueError):
+      continue  # reading the recording itself reports what is wrong with it
+    if meta.get('source') == sim.SOURCE and meta.get('simulator_version') != sim.VERSION:
+      stale.append((p, meta.get('simulator_version', 1)))
+  if stale:
+    print(f'cforce: WARNING: {raw}: {len(stale)} recording(s) simulated by an earlier cforce (simulator version '
+          f'{stale[0][1]}; this one is {sim.VERSION}); delete {raw} and the data prepared from it to simulate '
+          'them again', file=sys.stderr, flush=True)
+  return bool(stale)
 
 
 @dataclasses.dataclass

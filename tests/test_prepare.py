@@ -344,3 +344,55 @@ def test_unknown_beam_option_is_one_line(raw, tmp_path, capsys):
   err = capsys.readouterr().err.strip().splitlines()
   assert rc == 2 and len(err) == 1 and "direct_num_wrkers" in err[0], err
   assert not (tmp_path / "ds").exists()
+
+
+def _copy_recordings(src: pathlib.Path, dst: pathlib.Path, num: int) -> pathlib.Path:
+  import shutil  # pylint: disable=g-import-not-at-top
+  for p in sorted(src.iterdir())[:num]:
+    if p.is_dir():
+      shutil.copytree(p, dst / p.name)
+  return dst
+
+
+def test_recordings_of_an_earlier_simulator_are_named(simulated_small, tmp_path, capsys):
+  import json  # pylint: disable=g-import-not-at-top
+  from cforce import experiment  # pylint: disable=g-import-not-at-top
+  raw = _copy_recordings(simulated_small / 'raw', tmp_path / 'raw', 2)
+  assert json.loads((raw / 'seq_0000' / 'meta.json').read_text())['simulator_version'] == sim.VERSION
+  assert not experiment.warn_stale_simulation(raw)
+  assert capsys.readouterr().err == ''
+  meta_path = raw / 'seq_0001' / 'meta.json'
+  meta = json.loads(meta_path.read_text())
+  del meta['simulator_version']  # what a recording of the earlier simulator holds
+  meta_path.write_text(json.dumps(meta))
+  assert experiment.warn_stale_simulation(raw)
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and str(raw) in err[0] and '1 recording(s)' in err[0] and 'version 1' in err[0]
+  # A lab's own recordings carry no simulator stamp and get no warning.
+  meta['source'] = 'our rig'
+  meta_path.write_text(json.dumps(meta))
+  assert not experiment.warn_stale_simulation(raw)
+
+
+def test_a_dataset_of_an_earlier_format_is_prepared_again(simulated_small, tmp_path, monkeypatch, capsys):
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  from cforce import experiment  # pylint: disable=g-import-not-at-top
+  from cforce.preparation import params as params_lib  # pylint: disable=g-import-not-at-top
+  raw = _copy_recordings(simulated_small / 'raw', tmp_path / 'raw', 2)
+  cfg = ml_collections.ConfigDict({'dir': str(tmp_path / 'prepared'), 'raw_dir': str(raw), 'image_size': 16,
+                                   'flow_stack': 2, 'flow_scale': 0.125, 'tvl1': {}, 'links': {}})
+  experiment.ensure_dataset(cfg)
+  assert dataset.dataset_info(tmp_path / 'prepared')['params']['format'] == params_lib.FORMAT
+  capsys.readouterr()
+  monkeypatch.setattr(params_lib, 'FORMAT', params_lib.FORMAT + 1)   # a later cforce
+  monkeypatch.setattr(experiment.prepare_lib, 'FORMAT', params_lib.FORMAT)
+  experiment.ensure_dataset(cfg)
+  assert 'preparing it again' in capsys.readouterr().err
+  assert dataset.dataset_info(tmp_path / 'prepared')['params']['format'] == params_lib.FORMAT
+  # Without the recordings it was made from, it is used as it is, with a warning.
+  monkeypatch.setattr(params_lib, 'FORMAT', params_lib.FORMAT + 1)
+  monkeypatch.setattr(experiment.prepare_lib, 'FORMAT', params_lib.FORMAT)
+  cfg.raw_dir = str(tmp_path / 'gone')
+  assert experiment.ensure_dataset(cfg) == tmp_path / 'prepared'
+  err = capsys.readouterr().err
+  assert 'WARNING' in err and 'earlier cforce' in err and str(tmp_path / 'gone') in err

@@ -14,7 +14,9 @@ from cforce.preprocess import flow_encoding, shape, tip_angle, tvl1, vibe
 from cforce.preprocess import stages as stages_lib
 
 # Bumped whenever the meaning of a prepared example changes, so older caches are not reused.
-FORMAT = 2  # 2: the links stage; the simulator renders the tube by exact coverage
+# 2: the links stage; the simulator renders the tube by exact coverage. 3: the tip angle's coverage
+# weights against each rim pixel's local scene level.
+FORMAT = 3
 
 
 def _check_keys(group: str, given: Mapping[str, Any], fn) -> dict[str, Any]:

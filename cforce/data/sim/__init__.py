@@ -43,6 +43,11 @@ from cforce.data.sim import render
 from cforce.data.sim import rig as rig_lib
 from cforce.io import atomic_write_text
 
+# Bumped whenever a seed's recordings change (frames, forces or truth), so that recordings an earlier
+# cforce simulated are told apart (meta.json 'simulator_version'; none before version 2).
+# 2: the tip electrode's rim is composited linearly in its coverage.
+VERSION = 2
+SOURCE = "cforce.data.sim"
 _MAX_TRIES = 50
 _CLEARANCE_MM = 1.1  # the tube's radius plus a margin, for parts other than the tip
 
@@ -208,7 +213,8 @@ def simulate_sequence(rng: np.random.Generator, num_frames: int, cath: mechanics
                       "the tissue towards the catheter (pressing gives Fz < 0), X = surface tangent "
                       "towards increasing image x"),
       "background": "empty scene with the stage at its held position",
-      "source": "cforce.data.sim",
+      "source": SOURCE,
+      "simulator_version": VERSION,
   }
   if rig != rig_lib.NOMINAL:
     meta["rig"] = rig.to_dict()
