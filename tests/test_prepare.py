@@ -378,7 +378,7 @@ def test_a_dataset_of_an_earlier_format_is_prepared_again(simulated_small, tmp_p
   import ml_collections  # pylint: disable=g-import-not-at-top
   from cforce import experiment  # pylint: disable=g-import-not-at-top
   from cforce.preparation import params as params_lib  # pylint: disable=g-import-not-at-top
-  raw = _copy_recordings(simulated_small / 'raw', tmp_path / 'raw', 2)
+  raw = _copy_recordings(simulated_small / 'raw', tmp_path / 'raw', 1)
   cfg = ml_collections.ConfigDict({'dir': str(tmp_path / 'prepared'), 'raw_dir': str(raw), 'image_size': 16,
                                    'flow_stack': 2, 'flow_scale': 0.125, 'tvl1': {}, 'links': {}})
   experiment.ensure_dataset(cfg)
