@@ -235,3 +235,23 @@ def test_tangential_sign_follows_image_x(direction):
   assert np.sign(x1 - x0) == -direction
   fx = tr.force[i:, 0]
   assert np.all(np.sign(fx) == np.sign(x1 - x0)) and np.abs(fx).min() > 0.003
+
+
+def test_the_statics_of_the_true_configuration_give_the_simulated_force():
+  """tools/probe_statics.py inverts the joints' balance (k θ + c θ̇ = T r + τ(F)) for the tip force; on
+  the simulator's own trajectory, sampled at 10 Hz like the camera, that gives the force it logged:
+  the balance the mechanics integrate, and the force convention the sensor reports."""
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'probe_statics.py'
+  spec = importlib.util.spec_from_file_location('probe_statics', path)
+  probe = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(probe)
+  seq = _probe(duration_s=20.0, amplitude_mm=8.0, frequency_hz=0.05)
+  tr = _run_probe(seq)
+  frames = slice(0, None, 20)  # 10 Hz
+  psi1 = math.radians(seq.shaft_angle_deg) + tr.q[frames, 0] - math.radians(seq.tissue_angle_deg)
+  force = probe.invert(psi1, tr.q[frames, :3], tr.t[frames], mechanics.Catheter())
+  err = np.abs(force - tr.force[frames])[tr.contact[frames]]
+  assert tr.contact[frames].mean() > 0.9
+  assert np.median(err[:, 1]) < 1e-4 and np.median(err[:, 0]) < 2e-3   # seen 1e-5 and 4e-4 N
+  assert np.abs(tr.force[frames]).mean() > 0.05                         # against forces of ~0.1 N
