@@ -22,9 +22,11 @@ Measured, as the mean width over the narrowest constant band with the same cover
 frames: when this design was chosen, on docs/results.md's runs of that time (three networks × 4
 folds, 5 calibration sequences each), 0.965 (|ŷ| alone 0.968, the score alone 0.994; log-linear
 scales were wider than constant). On today's page the ten networks span 0.90–1.09; for the demo at
-two fresh seeds, calibrated by crossfit, X 1.04 / 1.05 and Z 1.04 / 1.25 (README). Once the estimate
+four fresh seeds, calibrated by crossfit, X 1.00–1.13 and Z 1.01–1.16 (README). Once the estimate
 is near the true-configuration oracle, most of its error is a per-sequence offset (about half the
-variance of |error| lies between sequences), which no per-frame scale sees.
+variance of |error| lies between sequences), which no per-frame scale sees: the estimate's running
+maximum, its disagreement with the ridge baseline, the joints' bending or a boosted model of all of
+them did no better than this design.
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test

@@ -24,8 +24,9 @@ tool prints, against the logged labels (test MAE, N, sequence-grouped CV where a
   ridge_links / + statics(reading) the evaluations' ridge on image geometry + links, alone and with
                                    the reading's inversion as an input
   the noise floor;
-and the inversion's sensitivity: the mean |change| of its force (N) when one true joint angle is
-off by 0.05°, about the links reading's median error.
+and the inversion's sensitivity: the median |change| of its force (N) over frames when one true joint
+angle is off by 0.05°, about the links reading's median error (where the two long links are nearly
+parallel the inversion is singular, and the reading's errors there are what ruins it).
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
       off = theta.copy()
       off[:, j] += np.deg2rad(PERTURB_DEG)
       moved_psi1 = psi1 + (np.deg2rad(PERTURB_DEG) if j == 0 else 0.0)
-      per_joint.append(np.abs(invert(moved_psi1, off, t, cath) - exact).mean(0))
+      per_joint.append(np.abs(invert(moved_psi1, off, t, cath) - exact))
     sens.append(per_joint)
   y = rows['force']
   mae = lambda preds: float(np.abs(np.concatenate(preds) - np.concatenate(y)).mean())
@@ -151,13 +152,14 @@ def main(argv: list[str] | None = None) -> int:
       'ridge_links + statics(reading)': cv_mae(with_input('links', 'statics_reading'), y, args.folds),
       'noise floor': mae(rows['true']),
   }
-  s = np.mean(np.asarray(sens), axis=0)   # (3 joints, 2 axes)
+  # The median over frames: where the two long links are nearly parallel the inversion is singular.
+  s = np.stack([np.median(np.concatenate([per[j] for per in sens]), axis=0) for j in range(3)])  # (3, 2)
   result['sensitivity_n_per_0.05deg'] = {f'theta{j + 1}': {'x': float(s[j, 0]), 'z': float(s[j, 1])} for j in range(3)}
   print(f'{len(examples)} sequences, {sum(len(f) for f in y)} frames; test MAE (N) against the labels:')
   for name, v in result.items():
     if isinstance(v, float):
       print(f'  {name:32s} {v:.4f}')
-  print(f'force change when one true joint angle is off by {PERTURB_DEG}° (mean |dF|, N):')
+  print(f'force change when one true joint angle is off by {PERTURB_DEG}° (median |dF| over frames, N):')
   for j in range(3):
     print(f'  theta{j + 1}: X {s[j, 0]:.4f}  Z {s[j, 1]:.4f}')
   if args.out:
