@@ -225,8 +225,9 @@ def summarize(results: list[dict], shots, adapt) -> tuple[dict, str]:
             f'(per seed: ' + ', '.join(
                 f'{max(r["rigs"][n]["randomized"]["mae"] / r["rigs"]["nominal"]["randomized"]["mae"] for n in render):.2f}×'
                 for r in results) + f'); trained on the nominal rig alone, {worst_nominal:.2f}×: what the networks '
-            'read (the tip angle, the mask moments and the links reading off the tube\'s edges) is geometry that '
-            'the preprocessing recovers on every render shift, so randomizing buys little here. The mechanics '
+            'read (the tip angle and the links reading off the tube\'s edges) is geometry that the preprocessing '
+            'recovers on every render shift, so randomizing ' +
+            ('buys little here' if worst < worst_nominal else 'buys nothing here') + '. The mechanics '
             f'shifts cost the randomized network {mech}: a catheter that bends otherwise for the same force '
             'needs recordings of it.', '']
   for name in adapt:
