@@ -43,7 +43,7 @@ from cforce.data import dataset
 from cforce.data import pipeline
 from cforce.data import recording
 from cforce.data import sim
-from cforce.errors import ConfigError
+from cforce.errors import ConfigError, RecordingError
 from cforce.models import estimator
 from cforce.models import features as features_lib
 from cforce.models import fusion as fusion_lib
@@ -134,21 +134,26 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
   """
   out = pathlib.Path(data_cfg.dir)
   raw = pathlib.Path(data_cfg.raw_dir)
-  have_raw = raw.is_dir() and bool(recording.list_recordings(raw))
+  try:
+    have_raw = raw.is_dir() and bool(recording.list_recordings(raw))
+  except RecordingError:
+    have_raw = False  # said below, where the recordings are needed
   if have_raw:
     warn_stale_simulation(raw)
   if dataset.is_complete(out):
-    made_by = dataset.dataset_info(out).get('params', {}).get('format')
-    if made_by == prepare_lib.FORMAT:
-      return out
-    if not have_raw:
+    info = dataset.dataset_info(out)
+    made_by = (info.get('params') or {}).get('format')
+    if 'params' not in info or made_by == prepare_lib.FORMAT:
+      return out  # current, or written directly rather than prepared from recordings
+    same_raw = have_raw and pathlib.Path(str(info.get('raw_dir', ''))).resolve() == raw.resolve()
+    if not same_raw:
       print(f'cforce: WARNING: {out} was prepared by an earlier cforce (format {made_by}; this one writes '
-            f'{prepare_lib.FORMAT}) and {raw} holds no recordings to prepare again: using it as it is',
+            f'{prepare_lib.FORMAT}) and {raw} does not hold the recordings it was prepared from: using it as it is',
             file=sys.stderr, flush=True)
       return out
     print(f'cforce: {out} was prepared by an earlier cforce (format {made_by}; this one writes '
           f'{prepare_lib.FORMAT}): preparing it again', file=sys.stderr, flush=True)
-  if not have_raw:
+  if not (raw.is_dir() and recording.list_recordings(raw)):
     rig, randomize = data_cfg.get('sim_rig', 'nominal'), bool(data_cfg.get('sim_randomize', False))
     print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
           f'(seed {data_cfg.sim_seed}, {"randomized" if randomize else rig} rig) there', file=sys.stderr, flush=True)

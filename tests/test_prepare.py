@@ -396,3 +396,13 @@ def test_a_dataset_of_an_earlier_format_is_prepared_again(simulated_small, tmp_p
   assert experiment.ensure_dataset(cfg) == tmp_path / 'prepared'
   err = capsys.readouterr().err
   assert 'WARNING' in err and 'earlier cforce' in err and str(tmp_path / 'gone') in err
+
+
+def test_a_dataset_written_directly_is_used_without_a_word(tmp_path, capsys):
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  import tinydata  # pylint: disable=g-import-not-at-top
+  from cforce import experiment  # pylint: disable=g-import-not-at-top
+  out = tinydata.write_tiny_dataset(tmp_path / 'prepared', num=2)
+  cfg = ml_collections.ConfigDict({'dir': str(out), 'raw_dir': str(tmp_path / 'none')})
+  assert experiment.ensure_dataset(cfg) == out
+  assert capsys.readouterr().err == ''
