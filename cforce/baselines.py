@@ -86,6 +86,20 @@ def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray], alph
   return search.best_estimator_
 
 
+def cross_validated_mae(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray], folds: int) -> float:
+  """Mean test MAE (N) of `fit_ridge` over sequence-grouped folds (sequence i in fold i mod `folds`):
+  how much of the force a linear model finds in a per-sequence design, for the probing tools."""
+  fold_of = np.arange(len(designs)) % folds
+  maes = []
+  for f in range(folds):
+    train = [i for i in range(len(designs)) if fold_of[i] != f]
+    test = [i for i in range(len(designs)) if fold_of[i] == f]
+    ridge = fit_ridge([designs[i] for i in train], [targets[i] for i in train])
+    err = np.concatenate([ridge.predict(designs[i]) - np.asarray(targets[i], np.float64) for i in test])
+    maes.append(float(np.abs(err).mean()))
+  return float(np.mean(maes))
+
+
 def configuration_design(truth: Mapping[str, np.ndarray], tissue_angle_deg: float) -> np.ndarray:
   """The oracle's (T, 35) design matrix: the causal history of the true configuration q (T, 4)
   (θ1..θ3 rad, slide mm) and the tissue angle (rad)."""

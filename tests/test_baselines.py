@@ -82,3 +82,12 @@ def test_ridge_links_reads_the_links_and_only_where_they_are():
   assert mae['ridge_links'] < 0.1 * mae['ridge']
   plain = baselines.Baselines.fit([sequence(False) for _ in range(6)])
   assert set(plain.predict(sequence(False))) == {'median', 'ridge'}
+
+
+def test_cross_validated_mae_finds_a_linear_force_and_not_noise():
+  rng = np.random.default_rng(0)
+  xs = [rng.normal(size=(30, 3)) for _ in range(8)]
+  linear = [x @ np.array([[0.1, 0.0], [0.0, -0.2], [0.05, 0.05]]) for x in xs]
+  noise = [rng.normal(scale=0.1, size=(30, 2)) for _ in xs]
+  assert baselines.cross_validated_mae(xs, linear, 4) < 0.002
+  assert baselines.cross_validated_mae(xs, noise, 4) > 0.06   # |N(0, 0.1)| has a mean of 0.08

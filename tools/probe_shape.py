@@ -118,14 +118,7 @@ def cross_validate(readings: Sequence[Mapping], folds: int) -> dict[str, float]:
   fold_of = np.arange(len(readings)) % folds
   result = {}
   for name in per[0]:
-    maes = []
-    for f in range(folds):
-      train = [i for i in range(len(readings)) if fold_of[i] != f]
-      test = [i for i in range(len(readings)) if fold_of[i] == f]
-      ridge = baselines.fit_ridge([per[i][name] for i in train], [readings[i]['force'] for i in train])
-      err = np.concatenate([ridge.predict(per[i][name]) - readings[i]['force'] for i in test])
-      maes.append(float(np.abs(err).mean()))
-    result[name] = float(np.mean(maes))
+    result[name] = baselines.cross_validated_mae([p[name] for p in per], [r['force'] for r in readings], folds)
   maes = []
   for f in range(folds):
     train_force = np.concatenate([r['force'] for r, k in zip(readings, fold_of) if k != f])

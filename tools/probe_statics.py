@@ -92,18 +92,6 @@ def reading_inputs(links: np.ndarray, cath: mechanics.Catheter) -> tuple[np.ndar
   return psi1, np.stack([theta1, theta2, theta3], 1)
 
 
-def cv_mae(designs, targets, folds: int) -> float:
-  from sklearn.model_selection import GroupKFold  # pylint: disable=g-import-not-at-top
-  x, y = np.concatenate(designs), np.concatenate(targets)
-  groups = np.concatenate([np.full(len(d), i) for i, d in enumerate(designs)])
-  pred = np.zeros_like(y)
-  for train, test in GroupKFold(folds).split(x, y, groups):
-    tr = sorted(set(groups[train]))
-    model = baselines.fit_ridge([designs[i] for i in tr], [targets[i] for i in tr])
-    pred[test] = model.predict(x[test])
-  return float(np.abs(pred - y).mean())
-
-
 @cli_main
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog='probe_statics', description=__doc__.split('\n\n')[0])
@@ -146,10 +134,10 @@ def main(argv: list[str] | None = None) -> int:
   result = {
       'statics from the truth': mae(rows['statics_truth']),
       'statics from the links reading': mae(rows['statics_reading']),
-      'oracle': cv_mae(rows['oracle'], y, args.folds),
-      'oracle + statics(truth)': cv_mae(with_input('oracle', 'statics_truth'), y, args.folds),
-      'ridge_links': cv_mae(rows['links'], y, args.folds),
-      'ridge_links + statics(reading)': cv_mae(with_input('links', 'statics_reading'), y, args.folds),
+      'oracle': baselines.cross_validated_mae(rows['oracle'], y, args.folds),
+      'oracle + statics(truth)': baselines.cross_validated_mae(with_input('oracle', 'statics_truth'), y, args.folds),
+      'ridge_links': baselines.cross_validated_mae(rows['links'], y, args.folds),
+      'ridge_links + statics(reading)': baselines.cross_validated_mae(with_input('links', 'statics_reading'), y, args.folds),
       'noise floor': mae(rows['true']),
   }
   # The median over frames: where the two long links are nearly parallel the inversion is singular.
