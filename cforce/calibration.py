@@ -105,27 +105,44 @@ def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oo
     raise ConfigError(f"interval.method: {method!r} is not one of {', '.join(METHODS)}")
   if not preds:
     raise ConfigError('interval calibration: no calibration sequences (the run has an empty validation split)')
-  from scipy import optimize  # pylint: disable=g-import-not-at-top
   pred = np.concatenate([np.asarray(p, np.float64) for p in preds])
   err = np.abs(pred - np.concatenate([np.asarray(t, np.float64) for t in targets]))
   design = scale_design(pred, np.concatenate([np.asarray(o, np.float64) for o in oods]))
   out: dict[str, Any] = {'method': method, 'num_sequences': len(preds), 'num_frames': int(len(pred)),
                          'weights': {}, 'floor': {}, 'multiplier': {}}
   for i, axis in enumerate(AXES):
-    # The floor keeps a frame with a zero estimate from getting a zero-width interval.
-    floor = max(0.1 * float(err[:, i].mean()), 1e-6)
-    if method == 'scaled':
-      w, _ = optimize.nnls(design, err[:, i])
-      if not np.any(w > 0):
-        w = np.array([float(err[:, i].mean()), 0.0, 0.0, 0.0])
-    else:
-      w = np.array([1.0, 0.0, 0.0, 0.0])
-      floor = 1.0
-    out['weights'][axis] = [float(v) for v in w]
+    w, floor, multiplier = fit_scale(design if method == 'scaled' else design[:, :1], err[:, i], levels)
+    out['weights'][axis] = [float(v) for v in np.pad(w, (0, design.shape[1] - len(w)))]
     out['floor'][axis] = floor
-    scores = err[:, i] / _scale(design, w, floor)
-    out['multiplier'][axis] = {str(float(lv)): conformal_quantile(scores, lv) for lv in levels}
+    out['multiplier'][axis] = multiplier
   return out
+
+
+def fit_scale(design: np.ndarray, err: np.ndarray, levels: Sequence[float] = LEVELS,
+              ) -> tuple[np.ndarray, float, dict[str, float]]:
+  """One axis' scale and multipliers from calibration frames (see module doc).
+
+  Args:
+    design: (N, P) what the scale is a non-negative linear function of; P = 1 (a column of ones)
+      gives the constant band.
+    err: (N,) the frames' |error|, N.
+    levels: nominal coverages.
+
+  Returns:
+    (P,) weights, the floor (N; 1 for the constant band, whose scale is 1) and {str(level): q}.
+  """
+  from scipy import optimize  # pylint: disable=g-import-not-at-top
+  design, err = np.asarray(design, np.float64), np.asarray(err, np.float64)
+  if design.shape[1] == 1:
+    w, floor = np.array([1.0]), 1.0
+  else:
+    # The floor keeps a frame with a zero estimate from getting a zero-width interval.
+    floor = max(0.1 * float(err.mean()), 1e-6)
+    w, _ = optimize.nnls(design, err)
+    if not np.any(w > 0):
+      w = np.r_[float(err.mean()), np.zeros(design.shape[1] - 1)]
+  scores = err / _scale(design, w, floor)
+  return w, floor, {str(float(lv)): conformal_quantile(scores, lv) for lv in levels}
 
 
 def _scale(design: np.ndarray, w: Sequence[float], floor: float) -> np.ndarray:
@@ -154,28 +171,26 @@ def interval(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray,
 
 def coverage(model: Mapping[str, Any], pred: np.ndarray, target: np.ndarray, ood: np.ndarray,
              levels: Sequence[float] = LEVELS) -> dict[str, Any]:
-  """Per axis and nominal level: the empirical coverage of the interval on (N, 2) frames, its mean
-  width (N) and that width as a multiple of the axis' MAE; and, as the yardstick of adaptivity, the
-  narrowest constant width that covers the same fraction of these frames (`constant_width`, N)."""
+  """Per axis and nominal level, `efficiency` of the interval on (N, 2) frames."""
   pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
   err = np.abs(pred - target)
-  out: dict[str, Any] = {}
-  for i, axis in enumerate(AXES):
-    mae = float(err[:, i].mean())
-    per = {}
-    for lv in levels:
-      h = half_width(model, pred, ood, lv)[:, i]
-      inside = int(np.sum(err[:, i] <= h))
-      covered = inside / len(err)
-      width = float(np.mean(2 * h))
-      # The constant band with that coverage on these very frames, a bound no fixed width can beat:
-      # twice the `inside`-th smallest |error| (the largest error such a band must still hold).
-      const = 2 * float(np.sort(err[:, i])[inside - 1]) if inside else 0.0
-      per[str(float(lv))] = {'coverage': covered, 'mean_width': width,
-                             'width_over_mae': width / mae if mae > 0 else float('nan'),
-                             'constant_width': const}
-    out[axis] = per
-  return out
+  return {axis: {str(float(lv)): efficiency(half_width(model, pred, ood, lv)[:, i], err[:, i]) for lv in levels}
+          for i, axis in enumerate(AXES)}
+
+
+def efficiency(h: np.ndarray, err: np.ndarray) -> dict[str, float]:
+  """Of an interval with (N,) half-widths `h` on frames with (N,) |errors| `err` (N): its empirical
+  coverage, mean width (N), that width as a multiple of the MAE, and, as the yardstick of
+  adaptivity, the narrowest constant width that covers the same fraction of these frames
+  (`constant_width`, N: twice the largest |error| such a band must hold, a bound that no fixed
+  width can beat)."""
+  h, err = np.asarray(h, np.float64), np.asarray(err, np.float64)
+  mae = float(err.mean())
+  inside = int(np.sum(err <= h))
+  width = float(np.mean(2 * h))
+  return {'coverage': inside / len(err), 'mean_width': width,
+          'width_over_mae': width / mae if mae > 0 else float('nan'),
+          'constant_width': 2 * float(np.sort(err)[inside - 1]) if inside else 0.0}
 
 
 # --------------------------------------------------------------------------------------------------

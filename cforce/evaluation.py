@@ -27,6 +27,7 @@ Table-V box statistics.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import pathlib
 import shutil
@@ -99,16 +100,41 @@ def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict
               checkpoint: str | int) -> dict:
   """The run's calibration (`cforce.calibration`, saved as RUN/calibration.json): the interval
   model (None when `interval.method` is 'off'), the out-of-distribution model from the training and
-  validation frames, and the training frames' size.
+  validation frames, and the training frames' size. What the interval is calibrated on is
+  `calibration_set`'s."""
+  cal = calibration_set(workdir, data, config, predict_fn, variables)
+  intervals = None
+  if cal.preds is not None:
+    levels = sorted({*FIGURE_LEVELS, *calibration_lib.LEVELS, float(config.interval.level)})
+    intervals = calibration_lib.fit_intervals(cal.preds, [data.examples[i]['force'] for i in cal.indices], cal.oods,
+                                              method=config.interval.method, levels=levels)
+  return {'intervals': intervals, 'level': float(config.interval.level), 'checkpoint_step': int(step),
+          'checkpoint': str(checkpoint), 'calibration': cal.source,
+          'calibration_sequences': [str(data.examples[i]['name']) for i in cal.indices], 'ood': cal.ood,
+          'frame_sizes': data.info.get('frame_sizes'), 'note': cal.note}
 
-  The interval is calibrated on what `interval.calibration` names: 'validation', the run's
-  estimates of its validation sequences; 'crossfit', every training sequence's out-of-fold estimate
-  (`cforce.crossfit`, which trains the sub-models on first use), each with its out-of-distribution
-  score under the model of the sequences its sub-model trained on. With fewer than 2 training
-  sequences crossfit falls back to the validation sequences, and says so."""
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationSet:
+  """What a run's interval is calibrated on: example indices, their (T_i, 2) estimates (N) by a
+  network that never trained on them and (T_i,) out-of-distribution scores (None for both when
+  there is no interval), the run's OOD model, the set's name ('validation' or 'crossfit') and a note."""
+  indices: list[int]
+  preds: list[np.ndarray] | None
+  oods: list[np.ndarray] | None
+  ood: dict
+  source: str
+  note: str
+
+
+def calibration_set(workdir: str | os.PathLike, data: experiment.Data, config, predict_fn, variables) -> CalibrationSet:
+  """The calibration sequences that `interval.calibration` names: 'validation', the run's estimates
+  of its validation sequences (by `predict_fn` with `variables`); 'crossfit', every training
+  sequence's out-of-fold estimate (`cforce.crossfit`, which trains the sub-models on first use), each
+  with its out-of-distribution score under the model of the sequences its sub-model trained on.
+  With fewer than 2 training sequences crossfit falls back to the validation sequences, and says so."""
   val, train = list(data.split.val), list(data.split.train)
-  source = config.interval.calibration
-  intervals, note = None, ''
+  source, note = config.interval.calibration, ''
   features = {i: calibration_lib.ood_features(data.examples[i]) for i in train + val}
   ood = calibration_lib.fit_ood([features[i] for i in train], [features[i] for i in val])
   cal_idx, preds, oods = val, None, None
@@ -130,14 +156,7 @@ def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict
       oods = [calibration_lib.ood_score(ood, features[i]) for i in val]
     else:
       note = 'no validation sequences to calibrate an interval on (data.val_fraction): no intervals'
-  if preds is not None:
-    levels = sorted({*FIGURE_LEVELS, *calibration_lib.LEVELS, float(config.interval.level)})
-    intervals = calibration_lib.fit_intervals(preds, [data.examples[i]['force'] for i in cal_idx], oods,
-                                              method=config.interval.method, levels=levels)
-  return {'intervals': intervals, 'level': float(config.interval.level), 'checkpoint_step': int(step),
-          'checkpoint': str(checkpoint), 'calibration': source,
-          'calibration_sequences': [str(data.examples[i]['name']) for i in cal_idx], 'ood': ood,
-          'frame_sizes': data.info.get('frame_sizes'), 'note': note}
+  return CalibrationSet(cal_idx, preds, oods, ood, source, note)
 
 
 def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', split: str = 'test',

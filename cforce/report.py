@@ -471,7 +471,10 @@ ROBUSTNESS_BEGIN = '<!-- robustness: written by tools/robustness.py -->'
 ROBUSTNESS_END = '<!-- /robustness -->'
 FRESH_BEGIN = '<!-- fresh seeds: written by tools/check_learning.py -->'
 FRESH_END = '<!-- /fresh seeds -->'
-MARKED_SECTIONS = ((FRESH_BEGIN, FRESH_END), (ROBUSTNESS_BEGIN, ROBUSTNESS_END))
+INTERVAL_PROBE_BEGIN = '<!-- interval probe: written by tools/probe_interval.py -->'
+INTERVAL_PROBE_END = '<!-- /interval probe -->'
+MARKED_SECTIONS = ((FRESH_BEGIN, FRESH_END), (INTERVAL_PROBE_BEGIN, INTERVAL_PROBE_END),
+                   (ROBUSTNESS_BEGIN, ROBUSTNESS_END))
 
 
 def read_section(page: pathlib.Path, begin: str, end: str) -> str:

@@ -9,6 +9,7 @@ import tinydata
 # Every test process, and every command a test starts (they inherit the environment), reads and fills
 # one cache of compiled XLA programs: the tiny networks, ViBe and TV-L1 are then compiled once per
 # machine rather than once per process, and no test writes into the user's ~/.cache.
+os.environ['XLA_FLAGS'] = tinydata.xla_flags()
 _CACHE = tinydata.use_compilation_cache()
 os.environ.update({'CFORCE_JAX_CACHE': _CACHE, 'JAX_COMPILATION_CACHE_DIR': _CACHE,
                    'JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS': '0.5'})

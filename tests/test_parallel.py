@@ -29,10 +29,7 @@ def _free_port() -> int:
 def _train(data_dir, workdir, epochs=3, *extra, host_devices=4, env_extra=None):
   """Starts `cforce.train` on the tiny gru_concat, both streams and quick to compile (dropout on: its
   masks must not depend on the split either) in a process that sees `host_devices` CPU devices (0: no XLA flag)."""
-  env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
-  env['JAX_PLATFORMS'] = 'cpu'
-  if host_devices:
-    env['XLA_FLAGS'] = f'--xla_force_host_platform_device_count={host_devices}'
+  env = {**os.environ, 'JAX_PLATFORMS': 'cpu', 'XLA_FLAGS': tinydata.xla_flags(host_devices)}
   cmd = [sys.executable, '-m', 'cforce.train', '--config', str(ROOT / 'experiments' / 'tiny.py:gru_concat'),
          '--workdir', str(workdir), f'--config.data.dir={data_dir}', '--config.data.pad_multiple=40',
          f'--config.train.epochs={epochs}', '--config.model.dropout=0.1', *extra]
@@ -152,7 +149,7 @@ def test_every_process_starts_from_process_0s_values():
   """Values computed on each process (the input statistics, the ridge start) can differ in their last
   bits; `agree` gives every process process 0's, so that replicating them is legal."""
   port = _free_port()
-  env = {**{k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}, 'JAX_PLATFORMS': 'cpu'}
+  env = {**os.environ, 'JAX_PLATFORMS': 'cpu', 'XLA_FLAGS': tinydata.xla_flags()}
   procs = [subprocess.Popen([sys.executable, '-c', _AGREE, f'localhost:{port}', str(i)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT) for i in range(2)]
   outs = [out.strip().splitlines()[-1] for out, _ in _wait(procs)]  # gloo has its own lines before

@@ -107,7 +107,7 @@ def test_vmapped_grid_spread_over_two_devices_equals_sequential(tmp_path):
   data = tinydata.write_tiny_dataset(tmp_path / 'prepared')
   script = _SPREAD_SCRIPT.format(tests=str(ROOT / 'tests'), experiments=str(ROOT / 'experiments'),
                                  data=str(data))
-  env = {**os.environ, 'XLA_FLAGS': '--xla_force_host_platform_device_count=2'}
+  env = {**os.environ, 'XLA_FLAGS': tinydata.xla_flags(host_devices=2)}
   res = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env,
                        cwd=ROOT, timeout=300)
   assert res.returncode == 0, res.stderr[-3000:]

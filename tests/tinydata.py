@@ -52,6 +52,19 @@ def simulate_and_prepare(root: pathlib.Path, num: int, seed: int) -> pathlib.Pat
                          progress=False)
 
 
+# XLA's CPU backend at its lowest optimization level: the tests' networks are tiny, so compiling
+# them, not running them, is what takes their time, and at level 0 it takes about a quarter less.
+# Every test process and every command a test starts uses it (numbers compared within a test come
+# from the same level).
+XLA_TEST_FLAGS = '--xla_backend_optimization_level=0'
+
+
+def xla_flags(host_devices: int = 0) -> str:
+  """XLA_FLAGS for a command a test starts: the tests' level, and `host_devices` CPU devices (0: the
+  default one)."""
+  return XLA_TEST_FLAGS + (f' --xla_force_host_platform_device_count={host_devices}' if host_devices else '')
+
+
 def use_compilation_cache() -> str:
   """Points JAX's persistent compilation cache at one folder shared by the training test files, so
   the tiny networks' steps are compiled once per machine rather than once per test file."""
