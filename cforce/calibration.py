@@ -18,15 +18,17 @@ multiplier `q_a(level)` is the conformal quantile of |error| / s over the calibr
 geometry, so the interval is causal and the stream computes what evaluation does; the point estimate
 is never touched.
 
-Measured, as the mean width over the narrowest constant band with the same coverage on the test
-frames: when this design was chosen, on docs/results.md's runs of that time (three networks × 4
-folds, 5 calibration sequences each), 0.965 (|ŷ| alone 0.968, the score alone 0.994; log-linear
-scales were wider than constant). On today's page the ten networks span 0.90–1.09; for the demo at
-four fresh seeds, calibrated by crossfit, X 1.00–1.13 and Z 1.01–1.16 (README). Once the estimate
-is near the true-configuration oracle, most of its error is a per-sequence offset (about half the
-variance of |error| lies between sequences), which no per-frame scale sees: the estimate's running
-maximum, its disagreement with the ridge baseline, the joints' bending or a boosted model of all of
-them did no better than this design.
+Measured (`tools/probe_interval.py`, docs/results.md): when this design was chosen, on
+docs/results.md's runs of that time (three networks × 4 folds, 5 calibration sequences each), its
+mean width was 0.965 of the narrowest constant band with the same coverage on the test frames (|ŷ|
+alone 0.968, the score alone 0.994; log-linear scales were wider than constant), and the ten
+networks on today's page span 0.90–1.09. For the demo, calibrated by crossfit, at six fresh seeds
+with 4-fold CV, it is 0.92–1.07 (X) and 0.94–1.23 (Z) of the constant band fitted on the same
+calibration sequences with the same coverage, 1.00 and 1.04 on average. Once the estimate is near
+the true-configuration oracle, most of its error is an offset per sequence (about half the
+variance of |error| lies between sequences), and there is little for any per-frame scale to find:
+one equal to each sequence's own RMS error, were it known, gives 0.81 / 0.86, and boosted trees on
+all the simulator knows of each frame 0.91 / 0.96.
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test
