@@ -11,8 +11,12 @@ many sequences, and none that chose the checkpoint). Per axis a, the interval of
 `s_a` is the frame's *scale*: with method 'scaled' its non-negative weights are a least-squares fit
 of the calibration frames' |error| on (1, |ŷ_x|, |ŷ_z|, d), where d is the frame's
 out-of-distribution score (below): errors grow with the force (near zero before contact, largest at
-the deepest press) and on frames unlike the training data. With 'constant' it is 1, a fixed-width
-band. The
+the deepest press) and on frames unlike the training data. The weights are taken only
+`interval.scale_fraction` (½) of the way from the constant scale (mean |error|) to that fit, for two
+reasons: the band of least mean width at a given coverage grows slower than the error's scale (for
+Laplace errors of scale σ, as σ·ln(c/σ)), and from a few dozen sequences the fitted slopes are
+noisy, and a noisy scale widens the conformal quantile of |error| / s by more than it saves. With
+'constant' the scale is 1, a fixed-width band. The
 multiplier `q_a(level)` is the conformal quantile of |error| / s over the calibration frames: the
 ⌈(n + 1)·level⌉-th smallest of the n scores. The scale reads only the frame's own estimate and
 geometry, so the interval is causal and the stream computes what evaluation does; the point estimate
@@ -67,6 +71,7 @@ from cforce.preprocess import moments
 FILE = 'calibration.json'
 LEVELS = (0.5, 0.8, 0.9, 0.95)  # the nominal levels evaluation reports
 METHODS = ('scaled', 'constant')
+SCALE_FRACTION = 0.5            # interval.scale_fraction's default (module doc)
 OOD_QUANTILE = 0.99             # of the calibration frames' scores: the flag's threshold
 AXES = ('x', 'z')
 # What a run's interval was calibrated on (interval.calibration), as the summary line names it.
@@ -90,7 +95,8 @@ def conformal_quantile(scores: np.ndarray, level: float) -> float:
 
 
 def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oods: Sequence[np.ndarray], *,
-                  method: str = 'scaled', levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+                  method: str = 'scaled', levels: Sequence[float] = LEVELS,
+                  scale_fraction: float = SCALE_FRACTION) -> dict[str, Any]:
   """The interval model from calibration sequences (see module doc).
 
   Args:
@@ -98,22 +104,28 @@ def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oo
     oods: per sequence (T_i,) out-of-distribution scores (`ood_score`).
     method: 'scaled' or 'constant'.
     levels: the nominal coverages to hold multipliers for, each in (0, 1).
+    scale_fraction: how much of the fitted scale's variation 'scaled' keeps (`fit_scale`).
 
   Returns:
-    JSON-ready {'method', 'num_sequences', 'num_frames', 'weights': {axis: [w0, .., w3]},
-    'floor': {axis: N}, 'multiplier': {axis: {str(level): q}}}.
+    JSON-ready {'method', 'scale_fraction', 'num_sequences', 'num_frames', 'weights': {axis: [w0, ..,
+    w3]}, 'floor': {axis: N}, 'multiplier': {axis: {str(level): q}}}.
   """
   if method not in METHODS:
     raise ConfigError(f"interval.method: {method!r} is not one of {', '.join(METHODS)}")
+  if not 0.0 <= float(scale_fraction) <= 1.0:
+    raise ConfigError(f'interval.scale_fraction: {scale_fraction} is not in [0, 1] (0: a constant band, '
+                      '1: the least-squares scale)')
   if not preds:
     raise ConfigError('interval calibration: no calibration sequences (the run has an empty validation split)')
   pred = np.concatenate([np.asarray(p, np.float64) for p in preds])
   err = np.abs(pred - np.concatenate([np.asarray(t, np.float64) for t in targets]))
   design = scale_design(pred, np.concatenate([np.asarray(o, np.float64) for o in oods]))
-  out: dict[str, Any] = {'method': method, 'num_sequences': len(preds), 'num_frames': int(len(pred)),
+  out: dict[str, Any] = {'method': method, 'scale_fraction': float(scale_fraction),
+                         'num_sequences': len(preds), 'num_frames': int(len(pred)),
                          'weights': {}, 'floor': {}, 'multiplier': {}}
   for i, axis in enumerate(AXES):
-    w, floor, multiplier = fit_scale(design if method == 'scaled' else design[:, :1], err[:, i], levels)
+    w, floor, multiplier = fit_scale(design if method == 'scaled' else design[:, :1], err[:, i], levels,
+                                     scale_fraction)
     out['weights'][axis] = [float(v) for v in np.pad(w, (0, design.shape[1] - len(w)))]
     out['floor'][axis] = floor
     out['multiplier'][axis] = multiplier
@@ -121,14 +133,16 @@ def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oo
 
 
 def fit_scale(design: np.ndarray, err: np.ndarray, levels: Sequence[float] = LEVELS,
-              ) -> tuple[np.ndarray, float, dict[str, float]]:
+              scale_fraction: float = SCALE_FRACTION) -> tuple[np.ndarray, float, dict[str, float]]:
   """One axis' scale and multipliers from calibration frames (see module doc).
 
   Args:
-    design: (N, P) what the scale is a non-negative linear function of; P = 1 (a column of ones)
+    design: (N, P) what the scale is a non-negative linear function of, its first column ones; P = 1
       gives the constant band.
     err: (N,) the frames' |error|, N.
     levels: nominal coverages.
+    scale_fraction: the weights are this fraction of the least-squares fit plus the rest of the
+      constant scale (mean |error|, on the first column): 1 keeps the fit, 0 is the constant band.
 
   Returns:
     (P,) weights, the floor (N; 1 for the constant band, whose scale is 1) and {str(level): q}.
@@ -141,8 +155,8 @@ def fit_scale(design: np.ndarray, err: np.ndarray, levels: Sequence[float] = LEV
     # The floor keeps a frame with a zero estimate from getting a zero-width interval.
     floor = max(0.1 * float(err.mean()), 1e-6)
     w, _ = optimize.nnls(design, err)
-    if not np.any(w > 0):
-      w = np.r_[float(err.mean()), np.zeros(design.shape[1] - 1)]
+    constant = np.r_[float(err.mean()), np.zeros(design.shape[1] - 1)]
+    w = constant if not np.any(w > 0) else scale_fraction * w + (1.0 - scale_fraction) * constant
   scores = err / _scale(design, w, floor)
   return w, floor, {str(float(lv)): conformal_quantile(scores, lv) for lv in levels}
 

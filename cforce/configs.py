@@ -49,6 +49,10 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   interval.method          'scaled' (width follows the estimate), 'constant' or 'off': split-conformal
                            calibration over whole sequences (cforce.calibration); the point estimate
                            is the same under every choice
+  interval.scale_fraction  how much of the least-squares scale 'scaled' keeps, the rest being the
+                           constant band's (0.5; 1: the fit alone, 0: a constant band): the fitted
+                           slopes are noisy, and halving them narrowed the demo's interval at six
+                           simulator seeds where the fit alone did not
   interval.calibration     what the interval is calibrated on: 'validation' (the validation
                            sequences) or 'crossfit' (every training sequence, estimated by one of
                            interval.crossfit_folds sub-models trained without it, cforce.crossfit:
@@ -135,6 +139,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.interval = ml_collections.ConfigDict()
   c.interval.level = 0.9            # nominal coverage of the interval in predictions.csv and the stream
   c.interval.method = 'scaled'      # 'scaled' | 'constant' | 'off' (cforce.calibration)
+  c.interval.scale_fraction = 0.5   # of the fitted scale's variation that 'scaled' keeps
   c.interval.calibration = 'validation'  # 'validation' | 'crossfit' (cforce.crossfit)
   c.interval.crossfit_folds = 4     # sub-models of 'crossfit'
 

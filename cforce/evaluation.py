@@ -107,7 +107,8 @@ def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict
   if cal.preds is not None:
     levels = sorted({*FIGURE_LEVELS, *calibration_lib.LEVELS, float(config.interval.level)})
     intervals = calibration_lib.fit_intervals(cal.preds, [data.examples[i]['force'] for i in cal.indices], cal.oods,
-                                              method=config.interval.method, levels=levels)
+                                              method=config.interval.method, levels=levels,
+                                              scale_fraction=float(config.interval.scale_fraction))
   return {'intervals': intervals, 'level': float(config.interval.level), 'checkpoint_step': int(step),
           'checkpoint': str(checkpoint), 'calibration': cal.source,
           'calibration_sequences': [str(data.examples[i]['name']) for i in cal.indices], 'ood': cal.ood,

@@ -45,23 +45,35 @@ def test_nominal_coverage_on_new_sequences(method):
 def test_scaled_intervals_find_the_true_scale_and_beat_every_constant_band():
   rng = np.random.default_rng(1)
   cal = _sequences(rng, 30)
+  fit = calibration.fit_intervals(*cal, method='scaled', scale_fraction=1.0)
   scaled = calibration.fit_intervals(*cal, method='scaled')
   constant = calibration.fit_intervals(*cal, method='constant')
   # |Laplace(b)| has mean b: the fitted scale is the true one, 0.001 + 0.08 |F| + 0.005 d.
-  np.testing.assert_allclose(scaled['weights']['x'], [0.001, 0.08, 0.0, 0.005], atol=0.004)
-  np.testing.assert_allclose(scaled['weights']['z'], [0.001, 0.0, 0.08, 0.005], atol=0.01)  # |Fx|, |Fz| correlate
+  np.testing.assert_allclose(fit['weights']['x'], [0.001, 0.08, 0.0, 0.005], atol=0.004)
+  np.testing.assert_allclose(fit['weights']['z'], [0.001, 0.0, 0.08, 0.005], atol=0.01)  # |Fx|, |Fz| correlate
+  # The shipped scale goes half-way from that fit to the constant scale, the mean |error|.
+  pred, target = np.concatenate(cal[0]), np.concatenate(cal[1])
+  for i, axis in enumerate('xz'):
+    mean = np.abs(pred - target)[:, i].mean()
+    np.testing.assert_allclose(scaled['weights'][axis], 0.5 * np.array(fit['weights'][axis]) + [0.5 * mean, 0, 0, 0],
+                               rtol=1e-12)
   preds, targets, scores = (np.concatenate(x) for x in _sequences(rng, 200))
+  f = calibration.coverage(fit, preds, targets, scores)['z']['0.9']
   s = calibration.coverage(scaled, preds, targets, scores)['z']['0.9']
   c = calibration.coverage(constant, preds, targets, scores)['z']['0.9']
   ideal = 2 * np.log(10) * np.mean(0.001 + 0.08 * np.abs(preds[:, 1]) + 0.005 * scores)  # true scale, 90 %
-  assert s['mean_width'] < 1.03 * ideal
-  assert s['mean_width'] < 0.97 * s['constant_width']
+  assert f['mean_width'] < 1.03 * ideal
+  # The band of least mean width for a given coverage grows slower than the error's scale: halving
+  # the slopes narrows it even where the fit is exact.
+  assert s['mean_width'] / s['constant_width'] < f['mean_width'] / f['constant_width'] < 0.97
   # A constant band is its own narrowest constant band of that coverage, less the slack above the
   # largest error it holds: twice that error, exactly.
   h = calibration.half_width(constant, preds, scores, 0.9)[0, 1]
   err = np.abs(preds[:, 1] - targets[:, 1])
   assert c['constant_width'] == 2 * err[err <= h].max() <= c['mean_width']
   assert c['mean_width'] == pytest.approx(c['constant_width'], rel=0.02)
+  with pytest.raises(ConfigError, match=r'interval.scale_fraction: 1.5 is not in \[0, 1\]'):
+    calibration.fit_intervals(*cal, scale_fraction=1.5)
 
 
 def test_interval_is_centred_on_the_estimate_and_orders_its_levels():

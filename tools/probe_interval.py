@@ -6,10 +6,13 @@ scales that know what no estimator can (the simulator's truth).
 Reads `tools/check_learning.py`'s fold runs (RUN/fold<k>/, each calibrated by
 interval.calibration=crossfit and evaluated: RUN/fold<k>/crossfit/, RUN/fold<k>/eval/predictions.csv)
 and, per seed and axis, refits the interval on each fold's calibration sequences with one scale at a
-time, the split-conformal multiplier as `cforce.calibration` fits it:
+time, the weights and the split-conformal multiplier as `cforce.calibration` fits them (every row
+but the second at the shipped interval.scale_fraction):
 
   constant            a fixed-width band;
-  scaled              the shipped design, (1, |ŷ_x|, |ŷ_z|, d) (`cforce.calibration.scale_design`);
+  scaled, fit alone   the shipped design, (1, |ŷ_x|, |ŷ_z|, d) (`cforce.calibration.scale_design`),
+                      its least-squares weights as they are (interval.scale_fraction=1);
+  scaled              the same taken half-way to the constant scale, as shipped (scale_fraction 0.5);
   sequence rms        (1, the sequence's own RMS error): a scale that knows, for every frame, how wrong
                       the estimate is over its whole sequence; truth, not causal;
   omniscient          (1, boosted trees on what the simulator knows per frame: the true and the
@@ -46,7 +49,7 @@ from cforce import report  # noqa: E402
 from cforce.errors import ConfigError, cli_main  # noqa: E402
 from cforce.io import atomic_write_text, to_json  # noqa: E402
 
-SCALES = ('constant', 'scaled', 'sequence rms', 'omniscient')
+SCALES = ('constant', 'scaled, fit alone', 'scaled', 'sequence rms', 'omniscient')
 META = ('friction_static', 'friction_kinetic', 'tissue_angle_deg', 'amplitude_mm', 'mm_per_px', 'stage_held_mm')
 INNER_FOLDS = 4
 
@@ -118,7 +121,7 @@ def designs(fold: dict, scale: str, axis: int) -> tuple[np.ndarray, np.ndarray]:
   if scale == 'constant':
     cols = lambda seqs: [np.zeros((len(s['y']), 0)) for s in seqs]
     return stack(fold['cal'], cols(fold['cal'])), stack(fold['test'], cols(fold['test']))
-  if scale == 'scaled':
+  if scale.startswith('scaled'):
     d = lambda seqs: np.concatenate([calibration.scale_design(s['pred'], s['ood']) for s in seqs])
     return d(fold['cal']), d(fold['test'])
   if scale == 'sequence rms':
@@ -150,7 +153,8 @@ def probe(folds: list[dict], level: float) -> dict[str, dict[str, dict[str, floa
       h = []
       for fold, (ec, et) in zip(folds, errs):
         dc, dt = designs(fold, scale, a)
-        w, floor, q = calibration.fit_scale(dc, ec, (level,))
+        fraction = 1.0 if scale == 'scaled, fit alone' else calibration.SCALE_FRACTION
+        w, floor, q = calibration.fit_scale(dc, ec, (level,), fraction)
         h.append(q[str(float(level))] * np.maximum(dt @ w, floor))
       e = calibration.efficiency(np.concatenate(h), np.concatenate([et for _, et in errs]))
       out.setdefault(scale, {})[axis] = {'coverage': e['coverage'],
@@ -159,7 +163,9 @@ def probe(folds: list[dict], level: float) -> dict[str, dict[str, dict[str, floa
   return out
 
 
-LABELS = {'constant': 'constant', 'scaled': r'shipped: (1, \|ŷ_x\|, \|ŷ_z\|, d)',  # \| keeps the table whole
+LABELS = {'constant': 'constant',  # \| keeps the table whole
+          'scaled, fit alone': r'(1, \|ŷ_x\|, \|ŷ_z\|, d), least-squares weights as they are',
+          'scaled': r'shipped: (1, \|ŷ_x\|, \|ŷ_z\|, d), half-way to constant',
           'sequence rms': "truth: the sequence's own RMS error",
           'omniscient': 'truth: boosted trees on all the simulator knows of the frame'}
 
@@ -209,7 +215,7 @@ def main(argv=None) -> int:
     cells = [' '.join([f"{100 * m[a]['coverage']:.1f}" for a in calibration.AXES] +
                       [f"{m[a][k]:.3f}" for k in ('fitted', 'narrowest') for a in calibration.AXES])
              for m in per_seed + [mean]]
-    print(f'{scale:13s} | ' + ' | '.join(cells[:-1]) + ' | mean ' + cells[-1])
+    print(f'{scale:18s} | ' + ' | '.join(cells[:-1]) + ' | mean ' + cells[-1])
   if args.out:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
