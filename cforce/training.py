@@ -559,9 +559,10 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
   evaluated on its test sequences; mean ± std in DIR/cv.json.
 
   DIR/cv.json is rewritten after every fold, so a rerun reads the folds already finished (with an
-  unchanged config) instead of training them again. Each row holds the fold's test MAE, MSE, RMSE,
-  per-axis MAE, the baselines' MAE, the interval's coverage and widths at its nominal level (per
-  axis) and the fold's wall time (s, training and evaluation).
+  unchanged config) instead of training them again; a finished fold whose row an earlier version of
+  the evaluation wrote (`evaluation.VERSION`) is evaluated again. Each row holds the fold's test MAE,
+  MSE, RMSE, per-axis MAE, the baselines' MAE, the interval's coverage and widths at its nominal
+  level (per axis), the fold's wall time (s, training and evaluation) and the evaluation's version.
   """
   workdir = pathlib.Path(workdir)
   ks = list(range(config.data.num_folds)) if folds is None else [int(k) for k in folds]
@@ -578,21 +579,32 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
     fold_dir = workdir / f'fold{k}'
     if k in done and (fold_dir / ckpt_lib.CONFIG_FILE).is_file() and not config_differences(
         ckpt_lib.load_config(fold_dir), experiment.resolve_config(c)):
-      rows.append(done[k])
-      continue
-    if progress:
-      print(f'cforce: {progress} fold {k + 1}/{config.data.num_folds}', file=sys.stderr, flush=True)
-    t0 = time.time()
-    res = train_and_evaluate(c, fold_dir, allow_changes=allow_changes)
-    t = res['test']
-    rows.append({'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
-                 **{f'{a}_mae': t[a]['mae'] for a in ('x', 'z')},
-                 **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']},
-                 **_interval_row(t), 'wall_s': time.time() - t0})
+      if done[k].get('evaluation', 1) == evaluation.VERSION:
+        rows.append(done[k])
+        continue
+      # Trained as asked, but evaluated by code that reported otherwise: evaluated again, not trained.
+      print(f'cforce: {progress + " " if progress else ""}fold {k + 1}/{config.data.num_folds}: trained, '
+            f'evaluated again (its row in {workdir / "cv.json"} is from an earlier evaluation)',
+            file=sys.stderr, flush=True)
+      rows.append(_cv_row(k, evaluation.evaluate(fold_dir, checkpoint='best', split='test'), done[k]['wall_s']))
+    else:
+      if progress:
+        print(f'cforce: {progress} fold {k + 1}/{config.data.num_folds}', file=sys.stderr, flush=True)
+      t0 = time.time()
+      res = train_and_evaluate(c, fold_dir, allow_changes=allow_changes)
+      rows.append(_cv_row(k, res['test'], time.time() - t0))
     atomic_write_text(workdir / 'cv.json', to_json(_fold_summary(rows), indent=2) + '\n')
   summary = _fold_summary(rows)
   atomic_write_text(workdir / 'cv.json', to_json(summary, indent=2) + '\n')
   return summary
+
+
+def _cv_row(k: int, t: dict, wall_s: float) -> dict:
+  """Fold k's row of cv.json from its test metrics `t` (`evaluation.evaluate`)."""
+  return {'fold': k, **{m: t[m] for m in ('mae', 'mse', 'rmse')},
+          **{f'{a}_mae': t[a]['mae'] for a in ('x', 'z')},
+          **{f'{b}_mae': t['baselines'][b]['mae'] for b in t['baselines']},
+          **_interval_row(t), 'wall_s': float(wall_s), 'evaluation': evaluation.VERSION}
 
 
 def _interval_row(t: dict) -> dict:
@@ -608,7 +620,7 @@ def _interval_row(t: dict) -> dict:
 
 def _fold_summary(rows: list[dict]) -> dict:
   summary = {'folds': rows}
-  for m in [k for k in rows[0] if k != 'fold' and all(k in r for r in rows)]:
+  for m in [k for k in rows[0] if k not in ('fold', 'evaluation') and all(k in r for r in rows)]:
     v = np.array([r[m] for r in rows], np.float64)
     summary[m] = {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if len(v) > 1 else 0.0}
   return summary

@@ -18,6 +18,7 @@ import pytest
 
 import tinydata
 from cforce import checkpoint
+from cforce import evaluation
 from cforce import experiment
 from cforce import train
 from cforce import training
@@ -305,6 +306,15 @@ def test_cross_validation_folds(data_dir, tmp_path):
   (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').rename(tmp_path / 'moved')
   again = training.train_folds(c, tmp_path / 'cv')
   assert again['folds'] == summary['folds'] and not (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').exists()
+  # A row an earlier evaluation wrote is evaluated again, not trained: the same figures, this version.
+  old = json.loads((tmp_path / 'cv' / 'cv.json').read_text())
+  del old['folds'][1]['evaluation']
+  old['folds'][1]['mae'] = -1.0
+  (tmp_path / 'cv' / 'cv.json').write_text(json.dumps(old))
+  redone = training.train_folds(c, tmp_path / 'cv')
+  assert redone['folds'][1]['evaluation'] == evaluation.VERSION and not (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').exists()
+  assert redone['folds'][1]['mae'] == pytest.approx(summary['folds'][1]['mae'], rel=1e-6)
+  assert redone['folds'][0] == summary['folds'][0]
   c.data.num_folds = 2
   only = training.train_folds(c, tmp_path / 'cv', folds=[0])
   assert only['folds'] == summary['folds'][:1]

@@ -49,7 +49,7 @@ def run_seed(args, overrides, seed: int) -> dict:
   workdir = pathlib.Path(args.workdir) / f'seed{seed}'
   summary = training.train_folds(config, workdir, progress=f'seed {seed}')
   rows = summary['folds']
-  keys = [k for k in rows[0] if k not in ('fold', 'wall_s') and all(k in r for r in rows)]
+  keys = [k for k in rows[0] if k not in ('fold', 'wall_s', 'evaluation') and all(k in r for r in rows)]
   return {'seed': seed, 'tag': tag, 'network': config.model.name, 'level': float(config.interval.level),
           'calibration': config.interval.calibration, 'folds': rows,
           'mean': {k: float(np.mean([r[k] for r in rows])) for k in keys}}
