@@ -26,13 +26,14 @@ Measured (`tools/probe_interval.py`, docs/results.md): when this design was chos
 docs/results.md's runs of that time (three networks × 4 folds, 5 calibration sequences each), its
 mean width was 0.965 of the narrowest constant band with the same coverage on the test frames (|ŷ|
 alone 0.968, the score alone 0.994; log-linear scales were wider than constant), and the ten
-networks on today's page span 0.90–1.09. For the demo, calibrated by crossfit, at six fresh seeds
-with 4-fold CV, it is 0.92–1.07 (X) and 0.94–1.23 (Z) of the constant band fitted on the same
-calibration sequences with the same coverage, 1.00 and 1.04 on average. Once the estimate is near
-the true-configuration oracle, most of its error is an offset per sequence (about half the
-variance of |error| lies between sequences), and there is little for any per-frame scale to find:
-one equal to each sequence's own RMS error, were it known, gives 0.81 / 0.86, and boosted trees on
-all the simulator knows of each frame 0.91 / 0.96.
+networks on today's page, fitted alone, span 0.90–1.09. For the demo, calibrated by crossfit, at eight fresh
+seeds (113–120) with 4-fold CV, it is 0.93–1.06 (X) and 0.93–1.08 (Z) of the constant band fitted on
+the same calibration sequences with the same coverage, 0.99 and 0.99 on average (the least-squares
+weights alone: 1.01 and 1.07; the fraction ½ was chosen on 113–118). Once the estimate is near the
+true-configuration oracle, most of its error is an offset per sequence (about half the variance of
+|error| lies between sequences), and there is little for any per-frame scale to find: one equal to
+each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on all the
+simulator knows of each frame 0.91 / 0.96.
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test

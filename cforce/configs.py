@@ -51,8 +51,9 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            is the same under every choice
   interval.scale_fraction  how much of the least-squares scale 'scaled' keeps, the rest being the
                            constant band's (0.5; 1: the fit alone, 0: a constant band): the fitted
-                           slopes are noisy, and halving them narrowed the demo's interval at six
-                           simulator seeds where the fit alone did not
+                           slopes are noisy, and on the demo at eight simulator seeds halving them
+                           took the width from 1.01/1.07 to 0.99/0.99 of a constant band's
+                           (X/Z, at the same coverage; tools/probe_interval.py)
   interval.calibration     what the interval is calibrated on: 'validation' (the validation
                            sequences) or 'crossfit' (every training sequence, estimated by one of
                            interval.crossfit_folds sub-models trained without it, cforce.crossfit:
