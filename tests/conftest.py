@@ -1,6 +1,7 @@
 """Fixtures shared across test files, and one persistent compilation cache for the whole session."""
 
 import os
+import shutil
 
 import pytest
 
@@ -31,7 +32,18 @@ def pytest_collection_modifyitems(items):
 def simulated_small(tmp_path_factory):
   """5 simulated 'small' recordings (seed 4) in ROOT/raw, with truth, prepared at 16 px (flow stack 2,
   TV-L1 at 1/8 resolution) into ROOT/prepared; returns ROOT. Simulating and preparing take half a
-  minute, so the tests that only read them share one copy."""
-  root = tmp_path_factory.mktemp('simulated_small')
-  tinydata.simulate_and_prepare(root, 5, seed=4)
+  minute, so the tests that only read them share one copy: one per session, whichever worker process
+  asks first making it while the others wait."""
+  if not os.environ.get('PYTEST_XDIST_WORKER'):
+    root = tmp_path_factory.mktemp('simulated_small')
+    tinydata.simulate_and_prepare(root, 5, seed=4)
+    return root
+  import fcntl  # pylint: disable=g-import-not-at-top
+  root = tmp_path_factory.getbasetemp().parent / 'simulated_small'  # the session's, above every worker's
+  with open(root.parent / 'simulated_small.lock', 'w') as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    if not (root / '.complete').is_file():
+      shutil.rmtree(root, ignore_errors=True)
+      tinydata.simulate_and_prepare(root, 5, seed=4)
+      (root / '.complete').touch()
   return root
