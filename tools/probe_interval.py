@@ -87,6 +87,9 @@ def load_fold(run: pathlib.Path) -> dict:
   if config.interval.calibration != 'crossfit':
     raise ConfigError(f'{run}: calibrated on {config.interval.calibration}; this probe reads crossfit runs')
   data = experiment.load_data(config)
+  if len(data.split.train) < 2 or config.interval.method == 'off':
+    raise ConfigError(f'{run}: no crossfit calibration to probe (fewer than 2 training sequences, or '
+                      'interval.method is off)')
   cal = evaluation.calibration_set(run, data, config, None, None)
   raw = pathlib.Path(data.info.get('raw_dir') or config.data.raw_dir)
   cal_seqs = [{'name': str(data.examples[i]['name']), 'pred': np.asarray(p, np.float64),
