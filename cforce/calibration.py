@@ -6,34 +6,42 @@ exchangeable: the run's validation split (interval.calibration 'validation'), or
 sequence estimated by a sub-model trained without it ('crossfit', `cforce.crossfit`: 4–5 times as
 many sequences, and none that chose the checkpoint). Per axis a, the interval of a frame is
 
-    ŷ_a ± q_a(level) · s_a,     s_a = max(w_a · (1, |ŷ_x|, |ŷ_z|, d), floor_a)
+    ŷ_a ± q_a(level) · s_a,     s_a = max(w_a · x, floor_a)
 
-`s_a` is the frame's *scale*: with method 'scaled' its non-negative weights are a least-squares fit
-of the calibration frames' |error| on (1, |ŷ_x|, |ŷ_z|, d), where d is the frame's
-out-of-distribution score (below): errors grow with the force (near zero before contact, largest at
-the deepest press) and on frames unlike the training data. The weights are taken only
+`s_a` is the frame's *scale*, a non-negative linear function of a few numbers x the frame's own
+estimate gives:
+
+* 'neighbours' (the default): x = (1, g_a(ŷ)), where g_a is the mean |error| on axis a of the k
+  calibration frames whose estimates (ŷ_x, ŷ_z) lie nearest the frame's, each axis in units of its
+  spread over the calibration frames, k a fifth of them (`neighbour_error`). How wrong the network is
+  depends on where in the force plane it is, and not only on |ŷ|: on the demo's calibration frames
+  (seeds 113–118, fold 0) the mean |error| is about half the average where ŷ_z > −0.02 N (little or
+  no contact) and 1.5 (X) and 1.8 (Z) times it where ŷ_z < −0.15 N, and in X it is a third larger at
+  a small backward drag (−0.02 < ŷ_x < 0 N) than at the same forward one, which no combination of
+  |ŷ_x| and |ŷ_z| follows. A calibration frame's own g leaves out its sequence's
+  frames, so that its score |error| / s sees a scale as blind to that sequence as a new sequence's is.
+* 'scaled': x = (1, |ŷ_x|, |ŷ_z|, d), d the frame's out-of-distribution score (below).
+* 'constant': x = (1), a fixed-width band.
+
+The weights are a least-squares fit of the calibration frames' |error| on x, taken only
 `interval.scale_fraction` (½) of the way from the constant scale (mean |error|) to that fit, for two
 reasons: the band of least mean width at a given coverage grows slower than the error's scale (for
 Laplace errors of scale σ, as σ·ln(c/σ)), and from a few dozen sequences the fitted slopes are
-noisy, and a noisy scale widens the conformal quantile of |error| / s by more than it saves. With
-'constant' the scale is 1, a fixed-width band. The
+noisy, and a noisy scale widens the conformal quantile of |error| / s by more than it saves. The
 multiplier `q_a(level)` is the conformal quantile of |error| / s over the calibration frames: the
-⌈(n + 1)·level⌉-th smallest of the n scores. The scale reads only the frame's own estimate and
-geometry, so the interval is causal and the stream computes what evaluation does; the point estimate
-is never touched.
+⌈(n + 1)·level⌉-th smallest of the n scores. The scale reads only the frame's own estimate (and,
+with 'scaled', geometry), so the interval is causal and the stream computes what evaluation does;
+the point estimate is never touched.
 
-Measured (`tools/probe_interval.py`, docs/results.md): when this design was chosen, on
-docs/results.md's runs of that time (three networks × 4 folds, 5 calibration sequences each), its
-mean width was 0.965 of the narrowest constant band with the same coverage on the test frames (|ŷ|
-alone 0.968, the score alone 0.994; log-linear scales were wider than constant), and the ten
-networks on today's page, fitted alone, span 0.90–1.09. For the demo, calibrated by crossfit, at eight fresh
-seeds (113–120) with 4-fold CV, it is 0.93–1.06 (X) and 0.93–1.08 (Z) of the constant band fitted on
-the same calibration sequences with the same coverage, 0.99 and 0.99 on average (the least-squares
-weights alone: 1.01 and 1.07; the fraction ½ was chosen on 113–118). Once the estimate is near the
-true-configuration oracle, most of its error is an offset per sequence (about half the variance of
-|error| lies between sequences), and there is little for any per-frame scale to find: one equal to
-each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on all the
-simulator knows of each frame 0.91 / 0.96.
+Measured (`tools/probe_interval.py`, docs/results.md "How far the interval can adapt"): for the demo,
+calibrated by crossfit, at eight simulator seeds (113–120) with 4-fold CV, the mean width of the
+'neighbours' interval is 0.977 (X) and 0.965 (Z) on average of the constant band fitted on the same
+calibration sequences with the same coverage (per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives
+0.988 and 0.991 (0.93–1.06, 0.93–1.08). The design was chosen on seeds 113–118. Once the estimate is
+near the true-configuration oracle, most of its error is an offset per sequence (about half the
+variance of |error| lies between sequences), and there is little for any per-frame scale to find:
+one equal to each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on
+all the simulator knows of each frame 0.91 / 0.96.
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test
@@ -71,8 +79,9 @@ from cforce.preprocess import moments
 
 FILE = 'calibration.json'
 LEVELS = (0.5, 0.8, 0.9, 0.95)  # the nominal levels evaluation reports
-METHODS = ('scaled', 'constant')
+METHODS = ('neighbours', 'scaled', 'constant')
 SCALE_FRACTION = 0.5            # interval.scale_fraction's default (module doc)
+NEIGHBOUR_FRACTION = 0.2        # of the calibration frames, the neighbours a 'neighbours' scale averages
 OOD_QUANTILE = 0.99             # of the calibration frames' scores: the flag's threshold
 AXES = ('x', 'z')
 # What a run's interval was calibrated on (interval.calibration), as the summary line names it.
@@ -96,20 +105,22 @@ def conformal_quantile(scores: np.ndarray, level: float) -> float:
 
 
 def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oods: Sequence[np.ndarray], *,
-                  method: str = 'scaled', levels: Sequence[float] = LEVELS,
+                  method: str = 'neighbours', levels: Sequence[float] = LEVELS,
                   scale_fraction: float = SCALE_FRACTION) -> dict[str, Any]:
   """The interval model from calibration sequences (see module doc).
 
   Args:
     preds, targets: per sequence (T_i, 2) estimated and measured force, N.
     oods: per sequence (T_i,) out-of-distribution scores (`ood_score`).
-    method: 'scaled' or 'constant'.
+    method: 'neighbours', 'scaled' or 'constant'.
     levels: the nominal coverages to hold multipliers for, each in (0, 1).
-    scale_fraction: how much of the fitted scale's variation 'scaled' keeps (`fit_scale`).
+    scale_fraction: how much of the fitted scale's variation 'neighbours' and 'scaled' keep (`fit_scale`).
 
   Returns:
-    JSON-ready {'method', 'scale_fraction', 'num_sequences', 'num_frames', 'weights': {axis: [w0, ..,
-    w3]}, 'floor': {axis: N}, 'multiplier': {axis: {str(level): q}}}.
+    JSON-ready {'method', 'scale_fraction', 'num_sequences', 'num_frames', 'weights': {axis: [w0, ..]},
+    'floor': {axis: N}, 'multiplier': {axis: {str(level): q}}}, and with 'neighbours' the
+    calibration frames the scale looks up, 'neighbours': {'k', 'spread': [N, N], 'estimate': (N, 2)
+    list, 'error': {axis: (N,) list}}.
   """
   if method not in METHODS:
     raise ConfigError(f"interval.method: {method!r} is not one of {', '.join(METHODS)}")
@@ -120,16 +131,56 @@ def fit_intervals(preds: Sequence[np.ndarray], targets: Sequence[np.ndarray], oo
     raise ConfigError('interval calibration: no calibration sequences (the run has an empty validation split)')
   pred = np.concatenate([np.asarray(p, np.float64) for p in preds])
   err = np.abs(pred - np.concatenate([np.asarray(t, np.float64) for t in targets]))
-  design = scale_design(pred, np.concatenate([np.asarray(o, np.float64) for o in oods]))
+  ood = np.concatenate([np.asarray(o, np.float64) for o in oods])
   out: dict[str, Any] = {'method': method, 'scale_fraction': float(scale_fraction),
                          'num_sequences': len(preds), 'num_frames': int(len(pred)),
                          'weights': {}, 'floor': {}, 'multiplier': {}}
+  if method == 'neighbours':
+    out['neighbours'] = neighbour_table(pred, err)
+    sequence = np.concatenate([np.full(len(p), i) for i, p in enumerate(preds)])
+    # A calibration frame's scale must not know its own error, nor its sequence's: looked up among
+    # the other sequences' frames, as a new sequence's are among all of them.
+    looked_up = neighbour_error(out['neighbours'], pred, exclude=sequence, groups=sequence)
   for i, axis in enumerate(AXES):
-    w, floor, multiplier = fit_scale(design if method == 'scaled' else design[:, :1], err[:, i], levels,
-                                     scale_fraction)
-    out['weights'][axis] = [float(v) for v in np.pad(w, (0, design.shape[1] - len(w)))]
+    if method == 'neighbours':
+      design = np.stack([np.ones(len(pred)), looked_up[:, i]], axis=1)
+    elif method == 'scaled':
+      design = scale_design(pred, ood)
+    else:
+      design = np.ones((len(pred), 1))
+    w, floor, multiplier = fit_scale(design, err[:, i], levels, scale_fraction)
+    out['weights'][axis] = [float(v) for v in w]
     out['floor'][axis] = floor
     out['multiplier'][axis] = multiplier
+  return out
+
+
+def neighbour_table(pred: np.ndarray, err: np.ndarray) -> dict[str, Any]:
+  """What a 'neighbours' scale looks up: the calibration frames' (N, 2) estimates and |errors| (N),
+  the estimates' spread per axis (the distance's units) and k."""
+  spread = np.maximum(pred.std(axis=0), 1e-9)
+  return {'k': max(1, int(round(NEIGHBOUR_FRACTION * len(pred)))), 'spread': [float(v) for v in spread],
+          'estimate': pred.tolist(), 'error': {a: err[:, i].tolist() for i, a in enumerate(AXES)}}
+
+
+def neighbour_error(table: Mapping[str, Any], pred: np.ndarray, *, exclude: np.ndarray | None = None,
+                    groups: np.ndarray | None = None, chunk: int = 512) -> np.ndarray:
+  """(T, 2) estimates (N) -> (T, 2) float64: per axis, the mean |error| of the k calibration frames
+  whose estimates lie nearest (Euclidean, each axis in units of its spread), ties broken by the
+  frames' order so that one frame and a batch get the same answer. With `exclude` (T,) and `groups`
+  (N,), the frames of a row's own group are left out (the calibration frames themselves)."""
+  points = np.asarray(table['estimate'], np.float64) / np.asarray(table['spread'], np.float64)
+  errors = np.stack([np.asarray(table['error'][a], np.float64) for a in AXES], axis=1)
+  x = np.asarray(pred, np.float64).reshape(-1, 2) / np.asarray(table['spread'], np.float64)
+  k = int(table['k'])
+  out = np.empty((len(x), 2))
+  for start in range(0, len(x), chunk):
+    rows = slice(start, start + chunk)
+    dist = ((x[rows, None, :] - points[None]) ** 2).sum(-1)
+    if exclude is not None:
+      dist[np.asarray(exclude)[rows, None] == np.asarray(groups)[None]] = np.inf
+    nearest = np.argsort(dist, axis=1, kind='stable')[:, :k]
+    out[rows] = errors[nearest].mean(axis=1)
   return out
 
 
@@ -172,9 +223,15 @@ def half_width(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray, leve
   if key not in model['multiplier']['x']:
     raise ConfigError(f"interval level {level}: not calibrated (calibrated: "
                       f"{', '.join(model['multiplier']['x'])})")
-  design = scale_design(pred, ood)
-  return np.stack([model['multiplier'][a][key] * _scale(design, model['weights'][a], model['floor'][a])
-                   for a in AXES], axis=1)
+  pred = np.asarray(pred, np.float64).reshape(-1, 2)
+  ood = np.asarray(ood, np.float64).reshape(-1)
+  if model['method'] == 'neighbours':
+    looked_up = neighbour_error(model['neighbours'], pred)
+    designs = [np.stack([np.ones(len(pred)), looked_up[:, i]], axis=1) for i in range(len(AXES))]
+  else:  # 'scaled', and 'constant' whose one weight reads the first column
+    designs = [scale_design(pred, ood)[:, :len(model['weights'][a])] for a in AXES]
+  return np.stack([model['multiplier'][a][key] * _scale(d, model['weights'][a], model['floor'][a])
+                   for a, d in zip(AXES, designs)], axis=1)
 
 
 def interval(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray,

@@ -46,14 +46,14 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
   train.devices            data-parallel over this many devices (0 = every device JAX sees; the batch
                            is split along its sequences, cforce.parallel)
   interval.level           nominal coverage of the per-frame interval written beside every estimate
-  interval.method          'scaled' (width follows the estimate), 'constant' or 'off': split-conformal
+  interval.method          'neighbours' (width follows the error of the calibration frames whose
+                           estimates lie nearest), 'scaled' (a linear function of |estimate| and the
+                           out-of-distribution score), 'constant' or 'off': split-conformal
                            calibration over whole sequences (cforce.calibration); the point estimate
                            is the same under every choice
-  interval.scale_fraction  how much of the least-squares scale 'scaled' keeps, the rest being the
-                           constant band's (0.5; 1: the fit alone, 0: a constant band): the fitted
-                           slopes are noisy, and on the demo at eight simulator seeds halving them
-                           took the width from 1.01/1.07 to 0.99/0.99 of a constant band's
-                           (X/Z, at the same coverage; tools/probe_interval.py)
+  interval.scale_fraction  how much of the least-squares scale 'neighbours' and 'scaled' keep, the rest
+                           being the constant band's (0.5; 1: the fit alone, 0: a constant band): the
+                           fitted weights are noisy (tools/probe_interval.py)
   interval.calibration     what the interval is calibrated on: 'validation' (the validation
                            sequences) or 'crossfit' (every training sequence, estimated by one of
                            interval.crossfit_folds sub-models trained without it, cforce.crossfit:
@@ -139,8 +139,8 @@ def base(name: str) -> ml_collections.ConfigDict:
 
   c.interval = ml_collections.ConfigDict()
   c.interval.level = 0.9            # nominal coverage of the interval in predictions.csv and the stream
-  c.interval.method = 'scaled'      # 'scaled' | 'constant' | 'off' (cforce.calibration)
-  c.interval.scale_fraction = 0.5   # of the fitted scale's variation that 'scaled' keeps
+  c.interval.method = 'neighbours'  # 'neighbours' | 'scaled' | 'constant' | 'off' (cforce.calibration)
+  c.interval.scale_fraction = 0.5   # of the fitted scale's variation that the interval keeps
   c.interval.calibration = 'validation'  # 'validation' | 'crossfit' (cforce.crossfit)
   c.interval.crossfit_folds = 4     # sub-models of 'crossfit'
 

@@ -50,9 +50,9 @@ from cforce.errors import ConfigError
 from cforce.io import atomic_write_text, to_json
 
 # What an evaluation of the same checkpoint reports changes with this (2: the scaled interval's
-# weights half-way to the constant band, interval.scale_fraction); a cross-validation row made by
-# another is evaluated again (`cforce.training.train_folds`).
-VERSION = 2
+# weights half-way to the constant band, interval.scale_fraction; 3: the 'neighbours' interval by
+# default); a cross-validation row made by another is evaluated again (`cforce.training.train_folds`).
+VERSION = 3
 BASELINES = ('median', 'ridge')
 OPTIONAL = ('ridge_links',)  # only where the prepared data hold the links reading
 REFERENCES = ('oracle', 'noise_floor')  # only where the recordings have the simulator's ground truth

@@ -76,6 +76,51 @@ def test_scaled_intervals_find_the_true_scale_and_beat_every_constant_band():
     calibration.fit_intervals(*cal, scale_fraction=1.5)
 
 
+def _one_sided_sequences(rng, n, length=60):
+  """n sequences whose error is large only where the X force is positive (dragging one way), a scale
+  no non-negative combination of |ŷ_x|, |ŷ_z| can follow: (preds, targets, scores)."""
+  preds, targets, scores = [], [], []
+  for _ in range(n):
+    t = np.linspace(0, 4, length) + rng.uniform(0, 6)
+    force = np.stack([0.2 * np.sin(t), -np.abs(0.3 * np.cos(0.5 * t))], axis=1)
+    scale = np.where(force[:, :1] > 0, 0.02, 0.002) * np.ones((1, 2))
+    preds.append(force)
+    targets.append(force + rng.laplace(size=force.shape) * scale)
+    scores.append(np.ones(length))
+  return preds, targets, scores
+
+
+def test_neighbour_scale_follows_what_a_linear_one_cannot():
+  rng = np.random.default_rng(4)
+  cal = _one_sided_sequences(rng, 30)
+  models = {m: calibration.fit_intervals(*cal, method=m) for m in calibration.METHODS}
+  preds, targets, scores = (np.concatenate(x) for x in _one_sided_sequences(rng, 200))
+  cov = {m: calibration.coverage(models[m], preds, targets, scores)['x']['0.9'] for m in models}
+  for m, c in cov.items():
+    assert abs(c['coverage'] - 0.9) < 0.03, (m, c)
+  assert cov['neighbours']['mean_width'] < 0.8 * cov['constant']['mean_width']
+  assert cov['neighbours']['mean_width'] < 0.8 * cov['scaled']['mean_width']
+  # The looked-up error is the k nearest calibration frames' mean |error| (scikit-learn's k-NN
+  # regression in the same units), one frame at a time as in a batch.
+  from sklearn.neighbors import KNeighborsRegressor  # pylint: disable=g-import-not-at-top
+  table = models['neighbours']['neighbours']
+  spread, k = np.asarray(table['spread']), table['k']
+  assert k == round(calibration.NEIGHBOUR_FRACTION * len(table['estimate']))
+  ref = KNeighborsRegressor(n_neighbors=k).fit(np.asarray(table['estimate']) / spread,
+                                               np.stack([table['error']['x'], table['error']['z']], 1))
+  got = calibration.neighbour_error(table, preds[:300])
+  np.testing.assert_allclose(got, ref.predict(preds[:300] / spread), rtol=1e-9)
+  one = np.concatenate([calibration.neighbour_error(table, p[None]) for p in preds[:20]])
+  np.testing.assert_array_equal(one, got[:20])
+  # A calibration frame's own sequence is left out of its look-up.
+  groups = np.concatenate([np.full(len(p), i) for i, p in enumerate(cal[0])])
+  loo = calibration.neighbour_error(table, np.asarray(table['estimate'])[:60], exclude=groups[:60], groups=groups)
+  keep = groups != 0
+  ref = KNeighborsRegressor(n_neighbors=k).fit(np.asarray(table['estimate'])[keep] / spread,
+                                               np.asarray(table['error']['x'])[keep])
+  np.testing.assert_allclose(loo[:, 0], ref.predict(np.asarray(table['estimate'])[:60] / spread), rtol=1e-9)
+
+
 def test_interval_is_centred_on_the_estimate_and_orders_its_levels():
   rng = np.random.default_rng(2)
   model = calibration.fit_intervals(*_sequences(rng, 10))

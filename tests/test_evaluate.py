@@ -66,7 +66,7 @@ def test_metrics_equal_numpy_from_saved_predictions(runs):
   lo, _ = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', 'lo')
   hi, _ = evaluation.read_predictions(workdir / 'eval' / 'predictions.csv', 'hi')
   iv = m['interval']
-  assert iv['level'] == 0.9 and iv['method'] == 'scaled' and iv['calibration_sequences']
+  assert iv['level'] == 0.9 and iv['method'] == 'neighbours' and iv['calibration_sequences']
   assert not set(iv['calibration_sequences']) & set(m['sequences'])
   for i, axis in enumerate('xz'):
     got = iv['coverage'][axis]['0.9']
@@ -74,7 +74,7 @@ def test_metrics_equal_numpy_from_saved_predictions(runs):
     np.testing.assert_allclose(got['mean_width'], np.mean(hi[:, i] - lo[:, i]), rtol=1e-6)
     assert np.all(lo[:, i] < pred[:, i]) and np.all(pred[:, i] < hi[:, i])
   cal = json.loads((workdir / 'calibration.json').read_text())
-  assert cal['checkpoint_step'] == m['step'] and cal['intervals']['method'] == 'scaled'
+  assert cal['checkpoint_step'] == m['step'] and cal['intervals']['method'] == 'neighbours'
   # The test split is the longest and the shortest sequence (tiny: 1 + 1).
   assert len(m['sequences']) == 2
   assert res['test']['mae'] == pytest.approx(m['mae'])

@@ -10,9 +10,12 @@ time, the weights and the split-conformal multiplier as `cforce.calibration` fit
 but the second at the shipped interval.scale_fraction):
 
   constant            a fixed-width band;
-  scaled, fit alone   the shipped design, (1, |ŷ_x|, |ŷ_z|, d) (`cforce.calibration.scale_design`),
+  scaled, fit alone   the linear design, (1, |ŷ_x|, |ŷ_z|, d) (`cforce.calibration.scale_design`),
                       its least-squares weights as they are (interval.scale_fraction=1);
-  scaled              the same taken half-way to the constant scale, as shipped (scale_fraction 0.5);
+  scaled              the same taken half-way to the constant scale (scale_fraction 0.5);
+  neighbours          the shipped design: (1, the mean |error| of the calibration frames whose
+                      estimates lie nearest the frame's, `cforce.calibration.neighbour_error`; a
+                      calibration frame's own sequence left out), half-way to the constant scale;
   sequence rms        (1, the sequence's own RMS error): a scale that knows, for every frame, how wrong
                       the estimate is over its whole sequence; truth, not causal;
   omniscient          (1, boosted trees on what the simulator knows per frame: the true and the
@@ -49,7 +52,7 @@ from cforce import report  # noqa: E402
 from cforce.errors import ConfigError, cli_main  # noqa: E402
 from cforce.io import atomic_write_text, to_json  # noqa: E402
 
-SCALES = ('constant', 'scaled, fit alone', 'scaled', 'sequence rms', 'omniscient')
+SCALES = ('constant', 'scaled, fit alone', 'scaled', 'neighbours', 'sequence rms', 'omniscient')
 META = ('friction_static', 'friction_kinetic', 'tissue_angle_deg', 'amplitude_mm', 'mm_per_px', 'stage_held_mm')
 INNER_FOLDS = 4
 
@@ -127,6 +130,13 @@ def designs(fold: dict, scale: str, axis: int) -> tuple[np.ndarray, np.ndarray]:
   if scale.startswith('scaled'):
     d = lambda seqs: np.concatenate([calibration.scale_design(s['pred'], s['ood']) for s in seqs])
     return d(fold['cal']), d(fold['test'])
+  if scale == 'neighbours':
+    pred = np.concatenate([s['pred'] for s in fold['cal']])
+    groups = np.concatenate([np.full(len(s['pred']), i) for i, s in enumerate(fold['cal'])])
+    table = calibration.neighbour_table(pred, np.abs(pred - np.concatenate([s['y'] for s in fold['cal']])))
+    cal_col = calibration.neighbour_error(table, pred, exclude=groups, groups=groups)[:, axis]
+    test_col = [calibration.neighbour_error(table, s['pred'])[:, axis] for s in fold['test']]
+    return np.stack([np.ones(len(pred)), cal_col], 1), stack(fold['test'], test_col)
   if scale == 'sequence rms':
     rms = lambda seqs: [np.full(len(s['y']), np.sqrt(np.mean((s['pred'] - s['y'])[:, axis] ** 2))) for s in seqs]
     return stack(fold['cal'], rms(fold['cal'])), stack(fold['test'], rms(fold['test']))
@@ -168,7 +178,8 @@ def probe(folds: list[dict], level: float) -> dict[str, dict[str, dict[str, floa
 
 LABELS = {'constant': 'constant',  # \| keeps the table whole
           'scaled, fit alone': r'(1, \|ŷ_x\|, \|ŷ_z\|, d), least-squares weights as they are',
-          'scaled': r'shipped: (1, \|ŷ_x\|, \|ŷ_z\|, d), half-way to constant',
+          'scaled': r'(1, \|ŷ_x\|, \|ŷ_z\|, d), half-way to constant',
+          'neighbours': r'shipped: (1, the nearest calibration estimates\' mean \|error\|), half-way to constant',
           'sequence rms': "truth: the sequence's own RMS error",
           'omniscient': 'truth: boosted trees on all the simulator knows of the frame'}
 
