@@ -211,11 +211,12 @@ def _log(workdir: pathlib.Path, writer, record: dict) -> None:
 # Fields a resumed run may change (with allow_changes): they decide how long training goes on and what
 # it logs, not what a step computes. With a warm-up + cosine schedule the length sets the schedule, so
 # there it may not change either.
+# The interval is fitted after training: a finished run rerun with other settings of these only
+# evaluates again (and a finished cross-validation fold is evaluated again, not trained).
+EVALUATION_FIELDS = ('interval.level', 'interval.method', 'interval.scale_fraction', 'interval.calibration',
+                     'interval.crossfit_folds')
 RESUMABLE = ('train.epochs', 'train.steps', 'train.evaluate', 'train.eval_every', 'train.log_train_mae',
-             'train.keep_checkpoints', 'train.early_stopping_patience', 'train.devices',
-             # The interval is fitted after training: a finished run rerun with other settings
-             # only evaluates again.
-             'interval.level', 'interval.method', 'interval.calibration', 'interval.crossfit_folds')
+             'train.keep_checkpoints', 'train.early_stopping_patience', 'train.devices', *EVALUATION_FIELDS)
 
 
 def _flat(d: Mapping, prefix: str = '') -> dict:
@@ -560,7 +561,8 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
 
   DIR/cv.json is rewritten after every fold, so a rerun reads the folds already finished (with an
   unchanged config) instead of training them again; a finished fold whose row an earlier version of
-  the evaluation wrote (`evaluation.VERSION`) is evaluated again. Each row holds the fold's test MAE,
+  the evaluation wrote (`evaluation.VERSION`), or whose config differs only in EVALUATION_FIELDS, is
+  evaluated again. Each row holds the fold's test MAE,
   MSE, RMSE, per-axis MAE, the baselines' MAE, the interval's coverage and widths at its nominal
   level (per axis), the fold's wall time (s, training and evaluation) and the evaluation's version.
   """
@@ -577,15 +579,21 @@ def train_folds(config: ml_collections.ConfigDict, workdir: str | os.PathLike, a
     c = ml_collections.ConfigDict(config.to_dict())
     c.data.split, c.data.fold, c.train.evaluate = 'kfold', k, True
     fold_dir = workdir / f'fold{k}'
-    if k in done and (fold_dir / ckpt_lib.CONFIG_FILE).is_file() and not config_differences(
-        ckpt_lib.load_config(fold_dir), experiment.resolve_config(c)):
-      if done[k].get('evaluation', 1) == evaluation.VERSION:
+    resolved = experiment.resolve_config(c)
+    diff = (config_differences(ckpt_lib.load_config(fold_dir), resolved)
+            if k in done and (fold_dir / ckpt_lib.CONFIG_FILE).is_file() else None)
+    if diff is not None and set(diff) <= set(EVALUATION_FIELDS):
+      if not diff and done[k].get('evaluation', 1) == evaluation.VERSION:
         rows.append(done[k])
         continue
-      # Trained as asked, but evaluated by code that reported otherwise: evaluated again, not trained.
+      # Trained as asked, but evaluated by code that reported otherwise or with other interval
+      # settings: evaluated again, not trained.
+      why = (f'with changed {", ".join(diff)}' if diff
+             else f'its row in {workdir / "cv.json"} is from an earlier evaluation')
       print(f'cforce: {progress + " " if progress else ""}fold {k + 1}/{config.data.num_folds}: trained, '
-            f'evaluated again (its row in {workdir / "cv.json"} is from an earlier evaluation)',
-            file=sys.stderr, flush=True)
+            f'evaluated again ({why})', file=sys.stderr, flush=True)
+      if diff:
+        ckpt_lib.save_config(fold_dir, resolved)
       rows.append(_cv_row(k, evaluation.evaluate(fold_dir, checkpoint='best', split='test'), done[k]['wall_s']))
     else:
       if progress:

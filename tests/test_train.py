@@ -315,9 +315,18 @@ def test_cross_validation_folds(data_dir, tmp_path):
   assert redone['folds'][1]['evaluation'] == evaluation.VERSION and not (tmp_path / 'cv' / 'fold1' / 'metrics.jsonl').exists()
   assert redone['folds'][1]['mae'] == pytest.approx(summary['folds'][1]['mae'], rel=1e-6)
   assert redone['folds'][0] == summary['folds'][0]
+  # Another interval is fitted after training: every fold is evaluated again with it, not trained.
+  c.interval.method = 'constant'
+  (tmp_path / 'cv' / 'fold0' / 'metrics.jsonl').rename(tmp_path / 'moved0')
+  other = training.train_folds(c, tmp_path / 'cv')
+  assert [r['mae'] for r in other['folds']] == pytest.approx([r['mae'] for r in summary['folds']], rel=1e-6)
+  for k in range(2):
+    assert not (tmp_path / 'cv' / f'fold{k}' / 'metrics.jsonl').exists()
+    assert checkpoint.load_config(tmp_path / 'cv' / f'fold{k}').interval.method == 'constant'
+    assert json.loads((tmp_path / 'cv' / f'fold{k}' / 'calibration.json').read_text())['intervals']['method'] == 'constant'
   c.data.num_folds = 2
   only = training.train_folds(c, tmp_path / 'cv', folds=[0])
-  assert only['folds'] == summary['folds'][:1]
+  assert only['folds'] == other['folds'][:1]
 
 
 def test_fine_tuned_backbone_trains_from_images(data_dir, tmp_path):
