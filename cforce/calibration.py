@@ -34,14 +34,15 @@ with 'scaled', geometry), so the interval is causal and the stream computes what
 the point estimate is never touched.
 
 Measured (`tools/probe_interval.py`, docs/results.md "How far the interval can adapt"): for the demo,
-calibrated by crossfit, at eight simulator seeds (113–120) with 4-fold CV, the mean width of the
-'neighbours' interval is 0.977 (X) and 0.965 (Z) on average of the constant band fitted on the same
-calibration sequences with the same coverage (per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives
-0.988 and 0.991 (0.93–1.06, 0.93–1.08). The design was chosen on seeds 113–118. Once the estimate is
+calibrated by crossfit, with 4-fold CV, the 'neighbours' design was chosen on simulator seeds
+113–118 and then measured at fresh seeds 121 and 122: its mean width is 0.989 (X) and 0.996 (Z) on
+average of the constant band fitted on the same calibration sequences with the same coverage, which
+it holds at 88.2 % and 86.3 % of the test frames. Over the ten seeds 113–122 it is 0.980 and 0.971
+(per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives 0.984 and 0.994. Once the estimate is
 near the true-configuration oracle, most of its error is an offset per sequence (about half the
 variance of |error| lies between sequences), and there is little for any per-frame scale to find:
 one equal to each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on
-all the simulator knows of each frame 0.91 / 0.96.
+all the simulator knows of each frame 0.90 / 0.96 (ten seeds).
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test

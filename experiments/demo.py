@@ -27,9 +27,9 @@ and why (measured on 48 simulated sequences, 4-fold CV; see README):
     by heart;
   * a warm-up + cosine schedule over 1000 steps at a peak of 3e-3 with gradient clipping, instead of
     40 epochs (120 steps) at a constant rate: that many steps is what it takes to fit.
-On eight simulator seeds it was not developed on (113–120; README, "What the demo learns"), over
-4-fold CV, it reaches 1.04–1.49× the true-configuration oracle (1.20× on average), 0.56–0.82× the ridge
-baseline and 0.25–0.36× the median.
+On ten simulator seeds it was not developed on (113–122; README, "What the demo learns"), over
+4-fold CV, it reaches 1.04–1.49× the true-configuration oracle (1.21× on average), 0.56–0.82× the ridge
+baseline and 0.25–0.37× the median.
 40 sequences rather than 24: with 24, six seeds gave 1.13–1.89× the oracle (mean 1.47×).
 """
 

@@ -179,7 +179,7 @@ def probe(folds: list[dict], level: float) -> dict[str, dict[str, dict[str, floa
 LABELS = {'constant': 'constant',  # \| keeps the table whole
           'scaled, fit alone': r'(1, \|ŷ_x\|, \|ŷ_z\|, d), least-squares weights as they are',
           'scaled': r'(1, \|ŷ_x\|, \|ŷ_z\|, d), half-way to constant',
-          'neighbours': r'shipped: (1, the nearest calibration estimates\' mean \|error\|), half-way to constant',
+          'neighbours': r"shipped: (1, the nearest calibration estimates' mean \|error\|), half-way to constant",
           'sequence rms': "truth: the sequence's own RMS error",
           'omniscient': 'truth: boosted trees on all the simulator knows of the frame'}
 
