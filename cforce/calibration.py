@@ -347,6 +347,11 @@ def load(workdir: str | os.PathLike) -> dict[str, Any] | None:
                       f'{workdir} to write it again') from None
   if not isinstance(cal, dict) or 'intervals' not in cal:
     raise ConfigError(f'{path}: not a cforce calibration file')
+  iv = cal['intervals']
+  if iv is not None and (not isinstance(iv, dict) or iv.get('method') not in METHODS
+                         or (iv['method'] == 'neighbours' and not isinstance(iv.get('neighbours'), dict))):
+    raise ConfigError(f'{path}: its interval model is incomplete or of an unknown kind; run python -m '
+                      f'cforce.evaluate --workdir {workdir} to write it again')
   return cal
 
 

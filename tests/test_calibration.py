@@ -159,3 +159,17 @@ def test_ood_features_of_a_prepared_example():
   np.testing.assert_allclose(f[:, 6], [1.0, 2.0, 3.0])
   np.testing.assert_allclose(f[0, 0], 12 / 64)  # the area fraction of the moments
   assert calibration.ood_features({'shape': shape, 'angle': np.zeros(3)}).shape == (3, 7)
+
+
+def test_a_calibration_file_that_is_not_whole_is_one_line(tmp_path):
+  rng = np.random.default_rng(5)
+  model = calibration.fit_intervals(*_sequences(rng, 4))
+  calibration.save(tmp_path, {'intervals': model, 'level': 0.9})
+  assert calibration.load(tmp_path)['intervals'] == model
+  del model['neighbours']
+  calibration.save(tmp_path, {'intervals': model, 'level': 0.9})
+  with pytest.raises(ConfigError, match='calibration.json: its interval model is incomplete'):
+    calibration.load(tmp_path)
+  (tmp_path / calibration.FILE).write_text('{"intervals": ')
+  with pytest.raises(ConfigError, match='not valid JSON'):
+    calibration.load(tmp_path)
