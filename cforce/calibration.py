@@ -38,8 +38,9 @@ calibrated by crossfit, with 4-fold CV, the 'neighbours' design was chosen on si
 113–118 and then measured at fresh seeds 121 and 122: its mean width is 0.989 (X) and 0.996 (Z) on
 average of the constant band fitted on the same calibration sequences with the same coverage, which
 it holds at 88.2 % and 86.3 % of the test frames. Over the ten seeds 113–122 it is 0.980 and 0.971
-(per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives 0.984 and 0.994. Once the estimate is
-near the true-configuration oracle, most of its error is an offset per sequence (about half the
+(per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives 0.984 and 0.994. At seeds 123 and 124,
+measured after the design was fixed, it is 0.969 and 0.976 at 90.0 % and 91.1 % coverage. Once
+the estimate is near the true-configuration oracle, most of its error is an offset per sequence (about half the
 variance of |error| lies between sequences), and there is little for any per-frame scale to find:
 one equal to each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on
 all the simulator knows of each frame 0.90 / 0.96 (ten seeds).
