@@ -370,6 +370,11 @@ def summary(m: Mapping[str, Any]) -> str:
             f"{a.upper()} {c[a][key]['mean_width']:.4f} N ({c[a][key]['width_over_mae']:.1f}× MAE; constant band "
             f"with that coverage {c[a][key]['constant_width']:.4f} N)" for a in AXES) +
         (' — in sample: the validation split is what it was calibrated on' if iv.get('in_sample') else ''))
+    if iv.get('calibration', 'validation') == 'validation' and not iv.get('in_sample'):
+      # The validation sequences also chose the checkpoint, so their errors run small (README).
+      lines.append('  WARNING: calibrated on the validation sequences that chose the checkpoint, the interval '
+                   'tends to cover less than its level; interval.calibration=crossfit calibrates on every '
+                   'training sequence')
   if 'ood' in m:
     lines.append(f"  out of distribution: {100 * m['ood']['flagged_fraction']:.1f} % of the frames above the "
                  f"threshold {m['ood']['threshold']:.2f}")

@@ -173,3 +173,15 @@ def test_a_calibration_file_that_is_not_whole_is_one_line(tmp_path):
   (tmp_path / calibration.FILE).write_text('{"intervals": ')
   with pytest.raises(ConfigError, match='not valid JSON'):
     calibration.load(tmp_path)
+
+
+@pytest.mark.parametrize('calibrated_on, in_sample, warned', [
+    ('validation', False, True), ('crossfit', False, False), ('validation', True, False)])
+def test_summary_warns_when_the_validation_sequences_calibrate(calibrated_on, in_sample, warned):
+  band = {'coverage': 0.8, 'mean_width': 0.05, 'width_over_mae': 4.0, 'constant_width': 0.06}
+  m = {'interval': {'level': 0.9, 'method': 'neighbours', 'calibration': calibrated_on, 'in_sample': in_sample,
+                    'calibration_sequences': [0, 1, 2], 'coverage': {a: {'0.9': band} for a in 'xz'}}}
+  text = calibration.summary(m)
+  assert 'covers X 80.0 %, Z 80.0 %' in text
+  assert ('WARNING' in text) == warned
+  assert (' validation sequences' in text.splitlines()[0]) == (calibrated_on == 'validation')
