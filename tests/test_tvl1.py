@@ -8,7 +8,7 @@ import pytest
 from scipy import ndimage
 
 from cforce.errors import ConfigError
-from cforce.preprocess import tvl1
+from cforce.preprocess import color, tvl1
 from cforce.preprocess.known_flow import end_point_error as epe
 from cforce.preprocess.known_flow import known_flow_pair, texture
 
@@ -146,7 +146,7 @@ def test_warp_paths_give_the_same_bits(num_far):
 
 def test_rgb_to_gray_matches_opencv():
   rgb = np.random.default_rng(3).integers(0, 256, (7, 9, 3)).astype(np.float32)
-  np.testing.assert_allclose(np.asarray(tvl1.rgb_to_gray(rgb)), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
+  np.testing.assert_allclose(np.asarray(color.rgb_to_gray(rgb)), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
                              rtol=1e-6, atol=1e-3)
 
 

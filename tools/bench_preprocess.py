@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from cforce import cli
-from cforce.preprocess import tvl1
+from cforce.preprocess import color, tvl1
 from cforce.preprocess.known_flow import end_point_error, known_flow_pair
 
 # Paper Table II (τ, nscales, warps, ε); OpenCV's defaults otherwise, scale step 0.5.
@@ -63,7 +63,7 @@ def bench_tvl1(args) -> list[Row]:
   frame0, frame1, truth = known_flow_pair((args.height, args.width), args.flow_px)
   inputs = [('texture', frame0, frame1)]
   if (args.height, args.width) == (480, 640):
-    sim0, sim1 = np.asarray(tvl1.rgb_to_gray(simulated_sequence(args).frames[1:3]))
+    sim0, sim1 = np.asarray(color.rgb_to_gray(simulated_sequence(args).frames[1:3]))
     inputs.append(('sim', sim0, sim1))
   # Positional: the Python binding spells the inner-iterations keyword 'innnerIterations'.
   algo = cv2.optflow.DualTVL1OpticalFlow_create(

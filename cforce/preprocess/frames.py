@@ -17,7 +17,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from cforce.preprocess import flow_encoding, tvl1, vibe
+from cforce.preprocess import color, flow_encoding, vibe
 
 vibe_init = jax.jit(vibe.init, static_argnames=("radius", "subsampling", "num_samples", "min_matches"))
 vibe_step = jax.jit(vibe.step, donate_argnums=0)
@@ -26,7 +26,7 @@ vibe_step = jax.jit(vibe.step, donate_argnums=0)
 @functools.partial(jax.jit, static_argnames=("size",))
 def flow_gray(frame: jax.Array, size: tuple[int, int]) -> jax.Array:
   """(H, W, 3) uint8 RGB -> (h, w) float32 gray in [0, 255], antialiased bilinear when resized."""
-  gray = tvl1.rgb_to_gray(frame)
+  gray = color.rgb_to_gray(frame)
   if gray.shape == size:
     return gray
   return jax.image.resize(gray, size, method="linear", antialias=True)

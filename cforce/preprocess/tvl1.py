@@ -42,7 +42,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from cforce.errors import ConfigError
-from cforce.preprocess.color import rgb_to_gray  # noqa: F401  (frames -> TV-L1 input)
 
 _MIN_LEVEL_SIDE = 16
 _CUBIC_A = -0.75
