@@ -516,6 +516,11 @@ def _calibration_section(nets, results, level: float, args) -> list[str]:
       '',
       calibration_table([(n, results[n]['folds']) for n in nets]),
       *_calibration_reading(nets, results, level),
+      *([] if iv.get('calibration', 'validation') != 'validation' else [
+          'The validation sequences also chose each fold\'s checkpoint, so their errors run smaller than '
+          'those of unseen sequences and the intervals tend to cover less than their level; '
+          '`interval.calibration=crossfit`, the demo\'s, calibrates on every training sequence\'s out-of-fold '
+          'estimate (coverage on fresh seeds below).', '']),
   ]
 
 

@@ -75,6 +75,7 @@ def test_reproduce_table4_writes_the_page_and_a_rerun_trains_nothing(tmp_path, s
   # Every fold calibrated an interval on its validation sequence: coverage and width per network, axis.
   section = page.split('## Calibrated intervals')[1].split('\n## ')[0]
   assert all(f'| {n} | {a} |' in section for n in ('lstm_concat', 'lstm_mfn') for a in 'XZ')
+  assert "chose each fold's checkpoint" in section  # calibrated on validation: the page says what that costs
   for fig in ('boxplot', 'force_longest', 'force_shortest', 'learning_curve'):
     assert (tmp_path / 'docs' / 'figures' / f'{fig}.png').stat().st_size > 1000
     assert f'figures/{fig}.png' in page
