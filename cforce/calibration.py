@@ -40,10 +40,10 @@ average of the constant band fitted on the same calibration sequences with the s
 it holds at 88.2 % and 86.3 % of the test frames. Over the ten seeds 113–122 it is 0.980 and 0.971
 (per seed 0.90–1.01 and 0.89–1.03); 'scaled' gives 0.984 and 0.994. At seeds 123 and 124,
 measured after the design was fixed, it is 0.969 and 0.976 at 90.0 % and 91.1 % coverage. Once
-the estimate is near the true-configuration oracle, most of its error is an offset per sequence (about half the
-variance of |error| lies between sequences), and there is little for any per-frame scale to find:
-one equal to each sequence's own RMS error, were it known, gives 0.83 / 0.85, and boosted trees on
-all the simulator knows of each frame 0.90 / 0.96 (ten seeds).
+the estimate is near the true-configuration oracle, most of its error is an offset per sequence
+(about half the variance of |error| lies between sequences), and there is little for any per-frame
+scale to find: one equal to each sequence's own RMS error, were it known, gives 0.83 / 0.85, and
+boosted trees on all the simulator knows of each frame 0.90 / 0.96 (ten seeds).
 
 Scores of frames in one sequence are correlated, so the coverage guarantee of exchangeable conformal
 prediction holds across sequences only approximately; `coverage` measures what it is on the test
@@ -231,7 +231,8 @@ def half_width(model: Mapping[str, Any], pred: np.ndarray, ood: np.ndarray, leve
     looked_up = neighbour_error(model['neighbours'], pred)
     designs = [np.stack([np.ones(len(pred)), looked_up[:, i]], axis=1) for i in range(len(AXES))]
   else:  # 'scaled', and 'constant' whose one weight reads the first column
-    designs = [scale_design(pred, ood)[:, :len(model['weights'][a])] for a in AXES]
+    design = scale_design(pred, ood)
+    designs = [design[:, :len(model['weights'][a])] for a in AXES]
   return np.stack([model['multiplier'][a][key] * _scale(d, model['weights'][a], model['floor'][a])
                    for a, d in zip(AXES, designs)], axis=1)
 
