@@ -25,9 +25,17 @@ On simulated recordings, whose truth.npz holds the catheter's true configuration
 bound what any estimator can reach from the video:
 
   oracle       the same ridge model (history, standardisation, grouped CV) on the *true*
-               configuration instead of the image geometry: the three joint angles and the slide of
-               the pseudo-rigid-body model (truth `q`) and the tissue angle. It is what a perfect
-               reading of the catheter's shape gets with a linear model.
+               configuration instead of the image geometry. It is what a perfect reading of the
+               catheter's shape gets with a linear model. Two kinds, by what the world records:
+               'configuration' where every sequence has the pseudo-rigid-body model's coordinates
+               (truth `q`: the three joint angles and the slide; cforce.data.sim) and the tissue
+               angle; 'centerline' for any world with a true centerline (truth `centerline_mm`, the
+               Cosserat rod of cforce.data.rod, or the joint chain `joints_px` of cforce.data.sim):
+               the tangent angles at fixed arc-length stations from the tip
+               (`CENTERLINE_STATIONS_MM`) relative to the base's direction, the base's and the tip's
+               attitudes to the tissue, the tip's position relative to the centerline's first point
+               in the tissue's frame, and the tissue angle (`centerline_features`). A run trained on one world and tested on another gets the
+               centerline kind, the one both have.
   noise floor  the noise-free force at the frame times (truth `force_true`) taken as the
                prediction: its MAE against the logged label is the sensor's noise and offset, which
                no estimator can go below.
@@ -64,6 +72,11 @@ def sequence_design(example: Mapping[str, np.ndarray], links: bool = False) -> n
 
 
 TRUTH_KEYS = ('q', 'force_true')
+# Arc lengths from the distal end (mm) where the centerline oracle reads the tangent: 0 is the tip's
+# attitude; 28 mm spans the deflectable section of both simulated worlds' catheters (30 mm in
+# cforce.data.sim, 25-40 mm in cforce.data.rod), beyond which the shaft is straight.
+CENTERLINE_STATIONS_MM = tuple(float(s) for s in range(0, 29, 4))
+ORACLE_KINDS = ('configuration', 'centerline')
 
 
 def fit_ridge(designs: Sequence[np.ndarray], targets: Sequence[np.ndarray], alphas: Sequence[float] = ALPHAS):
@@ -101,30 +114,107 @@ def cross_validated_mae(designs: Sequence[np.ndarray], targets: Sequence[np.ndar
 
 
 def configuration_design(truth: Mapping[str, np.ndarray], tissue_angle_deg: float) -> np.ndarray:
-  """The oracle's (T, 35) design matrix: the causal history of the true configuration q (T, 4)
-  (θ1..θ3 rad, slide mm) and the tissue angle (rad)."""
+  """The configuration oracle's (T, 35) design matrix: the causal history of the true configuration q
+  (T, 4) (θ1..θ3 rad, slide mm) and the tissue angle (rad)."""
   q = np.asarray(truth['q'], np.float64)
   tissue = np.full((len(q), 1), np.deg2rad(float(tissue_angle_deg)))
   return history.causal_history(np.concatenate([q, tissue], axis=1))
 
 
+def _at_arc(points: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
+  """(T, J, 2) positions at arc lengths s (J,) along (T, K, 2) polylines whose cumulative arc
+  lengths are `arc` (T, K); clamped to the polyline's ends."""
+  out = np.empty((points.shape[0], len(s), 2))
+  for t in range(points.shape[0]):  # np.interp is 1-D; T is a few hundred at most
+    for a in range(2):
+      out[t, :, a] = np.interp(s, arc[t], points[t, :, a])
+  return out
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+  return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def centerline_features(centerline_mm: np.ndarray, tissue_angle_deg: float,
+                        stations_mm: Sequence[float] = CENTERLINE_STATIONS_MM, half_mm: float = 1.0) -> np.ndarray:
+  """(T, S + 7) float64 per-frame description of a true centerline (module doc, 'centerline' oracle).
+
+  Angles are taken where they are continuous: each station's tangent relative to the base's
+  direction (a bend, under half a turn), the base's and the tip's attitudes to the tissue line as
+  cosine and sine (a catheter that comes in along the tissue points near ±180° from it).
+
+  Args:
+    centerline_mm: (T, K, 2) points from the base (or the sheath exit) to the distal tip, mm, x right,
+      y up (the image's axes with y flipped).
+    tissue_angle_deg: the tissue line's orientation in the same frame.
+    stations_mm: arc lengths from the tip where the tangent is read.
+    half_mm: the tangent at s is the chord from s + half_mm to s − half_mm (one-sided at the tip).
+
+  Returns:
+    Per frame: the S bends (rad, CCW, station tangent minus base direction, unwrapped over time), cos
+    and sin of the base's and of the tip's attitude to the tissue line, the tip's position relative to
+    the first point (along and normal to the tissue line, mm) and the tissue angle (rad).
+  """
+  c = np.asarray(centerline_mm, np.float64)[:, ::-1]  # tip first
+  seg = np.linalg.norm(np.diff(c, axis=1), axis=-1)
+  arc = np.concatenate([np.zeros((len(c), 1)), np.cumsum(seg, axis=1)], axis=1)
+  s = np.asarray(stations_mm, np.float64)
+  d = _at_arc(c, arc, np.maximum(s - half_mm, 0.0)) - _at_arc(c, arc, s + half_mm)
+  tangent = np.arctan2(d[..., 1], d[..., 0])
+  base_d = c[:, -2] - c[:, -1]
+  base = np.arctan2(base_d[:, 1], base_d[:, 0])
+  bends = np.unwrap(_wrap(tangent - base[:, None]), axis=0)
+  phi = np.deg2rad(float(tissue_angle_deg))
+  rel = c[:, 0] - c[:, -1]
+  t_hat, n_hat = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
+  attitudes = [f(a - phi) for a in (base, tangent[:, 0]) for f in (np.cos, np.sin)]
+  return np.concatenate([bends, np.stack(attitudes + [rel @ t_hat, rel @ n_hat], axis=1),
+                         np.full((len(c), 1), phi)], axis=1)
+
+
+def centerline_from_joints(joints_px: np.ndarray, mm_per_px: float) -> np.ndarray:
+  """(T, 6, 2) joint chain in image px (x right, y down; cforce.data.sim truth `joints_px`) -> (T, 6, 2)
+  mm with y up: the pseudo-rigid-body catheter's centerline is the polyline of its joints."""
+  j = np.asarray(joints_px, np.float64) * float(mm_per_px)
+  return np.stack([j[..., 0], -j[..., 1]], axis=-1)
+
+
+def oracle_kind(truths: Sequence[Mapping[str, np.ndarray]]) -> str | None:
+  """The oracle every one of `truths` supports (ORACLE_KINDS, in that order of preference), or None."""
+  for kind, key in zip(ORACLE_KINDS, ('q', 'centerline_mm')):
+    if truths and all(key in t for t in truths):
+      return kind
+  return None
+
+
+def oracle_design(kind: str, truth: Mapping[str, np.ndarray], tissue_angle_deg: float) -> np.ndarray:
+  """The design matrix of the `kind` oracle for one sequence."""
+  if kind == 'configuration':
+    return configuration_design(truth, tissue_angle_deg)
+  if kind == 'centerline':
+    return history.causal_history(centerline_features(truth['centerline_mm'], tissue_angle_deg))
+  raise ValueError(f'unknown oracle kind {kind!r}; choose from {ORACLE_KINDS}')
+
+
 class Oracle:
   """The true-configuration ridge model of one training split (module doc): `Oracle.fit(examples,
-  truths)`, then `predict(example, truth)`."""
+  truths, kind)`, then `predict(example, truth)`."""
 
-  def __init__(self, ridge):
+  def __init__(self, ridge, kind: str = 'configuration'):
     self.ridge = ridge
+    self.kind = kind
 
   @classmethod
-  def fit(cls, examples: Sequence[Mapping[str, np.ndarray]], truths: Sequence[Mapping[str, np.ndarray]]) -> 'Oracle':
+  def fit(cls, examples: Sequence[Mapping[str, np.ndarray]], truths: Sequence[Mapping[str, np.ndarray]],
+          kind: str = 'configuration') -> 'Oracle':
     if not examples:
       raise ValueError('no training sequences to fit the oracle on')
-    return cls(fit_ridge([configuration_design(t, e['tissue_angle_deg']) for e, t in zip(examples, truths)],
-                          [e['force'] for e in examples]))
+    return cls(fit_ridge([oracle_design(kind, t, e['tissue_angle_deg']) for e, t in zip(examples, truths)],
+                         [e['force'] for e in examples]), kind)
 
   def predict(self, example: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray]) -> np.ndarray:
     """(T, 2) float64 force, N."""
-    return self.ridge.predict(configuration_design(truth, example['tissue_angle_deg']))
+    return self.ridge.predict(oracle_design(self.kind, truth, example['tissue_angle_deg']))
 
 
 class Baselines:
@@ -174,7 +264,8 @@ def summary(m: dict) -> str:
     links = (f'\n  with the links reading (cforce.preprocess.links): ridge MAE {b["ridge_links"]["mae"]:.4f} N; '
              f'network / that ridge {r["ridge_links"]:.2f}×')
   if 'oracle' in b:
-    refs = (f'\n  references (simulator ground truth): true-configuration oracle MAE {b["oracle"]["mae"]:.4f} N, '
+    refs = (f'\n  references (simulator ground truth): true-{m.get("oracle_kind", "configuration")} oracle MAE '
+            f'{b["oracle"]["mae"]:.4f} N, '
             f'sensor noise floor {b["noise_floor"]["mae"]:.4f} N; network / oracle {r["oracle"]:.2f}×, '
             f'network / floor {r["noise_floor"]:.2f}×')
   if r['median'] >= 1:

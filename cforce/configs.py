@@ -10,6 +10,9 @@ the paper's loss and learning rate for that row (Table III). Fields (units in br
                            (built on demand: simulate into raw_dir when it holds no recordings,
                            then `cforce.prepare.prepare(raw_dir, dir, ...)`)
   data.sim_preset, data.sim_num_sequences (0 = the preset's), data.sim_seed
+  data.sim_world           the simulated world (cforce.data.worlds: 'prb', cforce.data.sim's
+                           pseudo-rigid-body catheter; 'rod', the Cosserat rod of cforce.data.rod);
+                           another than 'prb' joins the default folder names (…-rod)
   data.sim_rig             the simulated rig (cforce.data.sim.rig.NAMED: 'nominal', a render shift
                            such as 'lighting', a mechanics shift such as 'stiff'); data.sim_randomize
                            draws a rig per sequence instead (domain randomisation). Either joins the
@@ -82,6 +85,7 @@ def base(name: str) -> ml_collections.ConfigDict:
   c.data.sim_preset = 'paper'
   c.data.sim_num_sequences = 0
   c.data.sim_seed = 0
+  c.data.sim_world = 'prb'
   c.data.sim_rig = 'nominal'
   c.data.sim_randomize = False
   c.data.image_size = 224

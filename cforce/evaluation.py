@@ -27,6 +27,7 @@ Table-V box statistics.
 from __future__ import annotations
 
 import csv
+import json
 import dataclasses
 import os
 import pathlib
@@ -67,37 +68,52 @@ _MODALITY = {('shape',): 'Shape', ('flow',): 'Optical Flow', ('shape', 'flow'): 
 
 
 def ground_truth(data: experiment.Data) -> list[dict[str, np.ndarray]] | None:
-  """The simulator's true configuration and noise-free force (`baselines.TRUTH_KEYS`) of every
-  sequence, from the recordings the dataset was prepared from; None when any lacks them."""
+  """The simulator's ground truth of every sequence, from the recordings the dataset was prepared
+  from: the noise-free force `force_true`, and what the oracles read (`baselines.oracle_kind`): the
+  pseudo-rigid-body configuration `q` where the world has one, and the true centerline
+  `centerline_mm` (x right, y up, mm) where it has one (cforce.data.rod), or built from the joint
+  chain `joints_px` (cforce.data.sim). None when any sequence lacks the noise-free force."""
   raw = data.info.get('raw_dir')
   if not raw:
     return None
   out = []
   for e in data.examples:
-    t = recording.read_truth(os.path.join(raw, e['name']), baselines_lib.TRUTH_KEYS)
-    if t is None or len(t['q']) != len(e['force']):
+    path = os.path.join(raw, e['name'])
+    t = recording.read_truth(path, ('force_true',))
+    if t is None or len(t['force_true']) != len(e['force']):
       return None
+    for key in ('q', 'centerline_mm'):
+      t.update(recording.read_truth(path, (key,)) or {})
+    if 'centerline_mm' not in t:
+      joints = recording.read_truth(path, ('joints_px',))
+      if joints is not None:
+        meta = json.loads((pathlib.Path(path) / recording.META).read_text())
+        t['centerline_mm'] = baselines_lib.centerline_from_joints(joints['joints_px'], meta['mm_per_px'])
     out.append(t)
   return out
 
 
 def baseline_predictions(data: experiment.Data, indices: Sequence[int],
-                         target: experiment.Data | None = None) -> list[dict[str, np.ndarray]]:
+                         target: experiment.Data | None = None) -> tuple[list[dict[str, np.ndarray]], str | None]:
   """{'median', 'ridge'} (T_i, 2) force of each sequence in `indices` of `target` (default: `data`),
   both fitted on the training split of `data`, the run's (cforce.baselines), and where the recordings
-  of both have ground truth {'oracle', 'noise_floor'} too."""
+  of both have ground truth {'oracle', 'noise_floor'} too; and the oracle's kind (None without)."""
   target = data if target is None else target
   fitted = baselines_lib.Baselines.fit([data.examples[i] for i in data.split.train])
   preds = [fitted.predict(target.examples[i]) for i in indices]
   truth = ground_truth(data)
   target_truth = truth if target is data else ground_truth(target)
+  kind = None
   if truth is not None and target_truth is not None:
-    oracle = baselines_lib.Oracle.fit([data.examples[i] for i in data.split.train],
-                                      [truth[i] for i in data.split.train])
+    kind = baselines_lib.oracle_kind([truth[i] for i in data.split.train] + [target_truth[i] for i in indices])
     for p, i in zip(preds, indices):
-      p['oracle'] = oracle.predict(target.examples[i], target_truth[i])
       p['noise_floor'] = np.asarray(target_truth[i]['force_true'], np.float64)
-  return preds
+    if kind is not None:
+      oracle = baselines_lib.Oracle.fit([data.examples[i] for i in data.split.train],
+                                        [truth[i] for i in data.split.train], kind)
+      for p, i in zip(preds, indices):
+        p['oracle'] = oracle.predict(target.examples[i], target_truth[i])
+  return preds, kind
 
 
 def calibrate(workdir: str | os.PathLike, data: experiment.Data, config, predict_fn, variables, step: int,
@@ -205,8 +221,10 @@ def evaluate(workdir: str | os.PathLike, *, checkpoint: str | int = 'best', spli
                 sequences=names)
   if on is not None:
     result['data'] = str(pathlib.Path(on).absolute())
-  base_preds = baseline_predictions(data, indices, target)
+  base_preds, kind = baseline_predictions(data, indices, target)
   columns = [b for b in BASELINES + OPTIONAL + REFERENCES if b in base_preds[0]]
+  if kind is not None:
+    result['oracle_kind'] = kind
   result['baselines'] = {}
   for b in columns:
     m = metrics_lib.error_metrics(np.concatenate([p[b] for p in base_preds]), np.concatenate(forces))

@@ -43,6 +43,7 @@ from cforce.data import dataset
 from cforce.data import pipeline
 from cforce.data import recording
 from cforce.data import sim
+from cforce.data import worlds
 from cforce.errors import ConfigError, RecordingError
 from cforce.models import estimator
 from cforce.models import features as features_lib
@@ -69,7 +70,9 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   d = c.data
   tag = f'{d.sim_preset}-seed{d.sim_seed}' + (f'-n{d.sim_num_sequences}' if d.sim_num_sequences else '')
   rig, randomize = d.get('sim_rig', 'nominal'), bool(d.get('sim_randomize', False))  # runs from before rigs
+  world = d.get('sim_world', 'prb')  # runs from before the rod world
   tag += ('-randomized' if randomize else '') + (f'-rig{rig}' if rig != 'nominal' else '')
+  tag += f'-{world}' if world != 'prb' else ''
   if not d.raw_dir:
     d.raw_dir = os.path.join('data', 'raw', tag)
   if not d.dir:
@@ -91,6 +94,7 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('optim.schedule', c.optim.schedule, SCHEDULES),
       ('data.split', d.split, SPLITS),
       ('data.sim_preset', d.sim_preset, tuple(sim.presets.PRESETS)),
+      ('data.sim_world', world, worlds.WORLDS),
       ('data.sim_rig', rig, tuple(sim.rig.NAMED)),
       ('interval.method', c.interval.method, calibration.METHODS + ('off',)),
       ('interval.calibration', c.interval.calibration, CALIBRATIONS),
@@ -110,6 +114,8 @@ def resolve_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
       ('loss.beta', math.isfinite(c.loss.beta) and c.loss.beta > 0, '> 0 (N)'),
       ('interval.level', 0 < c.interval.level < 1, 'in (0, 1), a coverage such as 0.9'),
       ('interval.crossfit_folds', c.interval.crossfit_folds >= 2, '≥ 2'),
+      ('data.sim_rig', not (world != 'prb' and rig != 'nominal'),
+       f"'nominal' with data.sim_world={world!r} (that world draws its own rigs: data.sim_randomize)"),
       ('data.sim_randomize', not (randomize and rig != 'nominal'),
        f"False with data.sim_rig={rig!r} (randomizing draws every sequence's rig)"),
       ('train.window', not (c.model.geometry_history and c.train.window > 0),
@@ -139,6 +145,7 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
   except RecordingError:
     have_raw = False  # said below, where the recordings are needed
   if have_raw:
+    check_world(raw, data_cfg.get('sim_world', 'prb'))
     warn_stale_simulation(raw)
   if dataset.is_complete(out):
     info = dataset.dataset_info(out)
@@ -155,10 +162,12 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
           f'{prepare_lib.FORMAT}): preparing it again', file=sys.stderr, flush=True)
   if not (raw.is_dir() and recording.list_recordings(raw)):
     rig, randomize = data_cfg.get('sim_rig', 'nominal'), bool(data_cfg.get('sim_randomize', False))
+    world = data_cfg.get('sim_world', 'prb')
     print(f'cforce: no recordings in {raw}; simulating the {data_cfg.sim_preset!r} preset '
-          f'(seed {data_cfg.sim_seed}, {"randomized" if randomize else rig} rig) there', file=sys.stderr, flush=True)
-    sim.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset,
-                         rig=rig, randomize=randomize)
+          f'(seed {data_cfg.sim_seed}, {world} world, {"randomized" if randomize else rig} rig) there',
+          file=sys.stderr, flush=True)
+    worlds.simulate_dataset(raw, data_cfg.sim_num_sequences or None, data_cfg.sim_seed, data_cfg.sim_preset,
+                            rig=rig, randomize=randomize, world=world)
   print(f'cforce: preparing {raw} into {out} (image size {data_cfg.image_size})', file=sys.stderr,
         flush=True)
   links = data_cfg.get('links', {})
@@ -167,6 +176,23 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
                       stage_params={'links': links.to_dict() if hasattr(links, 'to_dict') else dict(links)}
                       if links else None)
   return out
+
+
+def check_world(raw: pathlib.Path, world: str) -> None:
+  """Refuses, in one line, recordings in `raw` that another simulated world made than the config's
+  data.sim_world: training on them would measure the wrong world without a word. Recordings of a
+  real rig (no cforce simulator in meta.json 'source') pass."""
+  want = worlds.SOURCES[world]
+  for p in recording.list_recordings(raw):
+    try:
+      source = json.loads((p / recording.META).read_text()).get('source')
+    except (OSError, ValueError, AttributeError):
+      continue  # reading the recording itself reports what is wrong with it
+    if source in worlds.SOURCES.values() and source != want:
+      other = next(w for w, s in worlds.SOURCES.items() if s == source)
+      raise ConfigError(f'{p}: simulated in the {other!r} world, but data.sim_world is {world!r}; point '
+                        f'data.raw_dir and data.dir elsewhere (experiments/demo.py:{world} does) or set '
+                        f'data.sim_world={other!r}')
 
 
 def warn_stale_simulation(raw: pathlib.Path) -> bool:

@@ -1,9 +1,11 @@
-"""`python -m cforce.sim --out DIR --num_sequences N --seed S [--preset paper|small] [--rig NAME | --randomize]`.
+"""`python -m cforce.sim --out DIR --num_sequences N --seed S [--preset paper|small] [--world prb|rod] [--rig NAME | --randomize]`.
 
 Simulates a folder of recordings of the catheter rig (cforce.data.sim), prints the force
 statistics beside the paper's Table I and writes them to DIR/stats.json. `--rig` films every
 sequence on a named rig (cforce.data.sim.rig: the nominal one, a render shift such as `lighting`
 or `camera`, or a mechanics shift such as `stiff`); `--randomize` draws a rig per sequence.
+`--world rod` simulates the second world instead (cforce.data.rod: a Cosserat-rod catheter on
+PyElastica filmed by Mitsuba 3; `pip install -e '.[rod]'`), whose rigs `--randomize` draws too.
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ def _flags() -> flags.FlagValues:
                     flag_values=fv)
   flags.DEFINE_boolean("randomize", False, "draw a rig per sequence from wide ranges of camera, lighting, "
                        "card, optics, noise and catheter look (domain randomisation)", flag_values=fv)
+  flags.DEFINE_enum("world", "prb", ("prb", "rod"),
+                    "prb: the pseudo-rigid-body catheter and cforce's renderer (cforce.data.sim); rod: a "
+                    "Cosserat rod (PyElastica) filmed by Mitsuba 3 (cforce.data.rod)", flag_values=fv)
   flags.DEFINE_boolean("progress", True, "show the progress bar", flag_values=fv)
   return fv
 
@@ -40,18 +45,22 @@ def main(argv: list[str] | None = None) -> int:
   argv = sys.argv[1:] if argv is None else list(argv)
   fv = cli.parse(["python -m cforce.sim", *argv], _flags(),
                  "python -m cforce.sim --out DIR [--num_sequences N] [--seed S] [--preset paper|small] "
-                 "[--rig NAME | --randomize]")
+                 "[--world prb|rod] [--rig NAME | --randomize]")
   cli.require(fv, "out")
   if fv.num_sequences is not None and fv.num_sequences < 1:
     raise ConfigError("--num_sequences: must be at least 1")
   if fv.randomize and fv.rig != "nominal":
     raise ConfigError(f"--randomize draws every sequence's rig; drop --rig={fv.rig}")
 
-  from cforce.data import sim
-  stats = sim.simulate_dataset(fv.out, fv.num_sequences, fv.seed, fv.preset, progress=fv.progress,
-                               rig=fv.rig, randomize=fv.randomize)
+  if fv.world != "prb" and fv.rig != "nominal":
+    raise ConfigError(f"--rig: the {fv.world} world draws its own rigs (--randomize); drop --rig={fv.rig}")
+
+  from cforce.data import sim, worlds
+  stats = worlds.simulate_dataset(fv.out, fv.num_sequences, fv.seed, fv.preset, progress=fv.progress,
+                                  rig=fv.rig, randomize=fv.randomize, world=fv.world)
   print(sim.format_stats(stats, stats["num_frames"], stats["num_sequences"]))
-  print(f"wrote {stats['num_sequences']} recordings ({stats['rig']} rig) and stats.json to {fv.out}")
+  print(f"wrote {stats['num_sequences']} recordings ({stats.get('world', 'prb')} world, {stats['rig']} rig) and "
+        f"stats.json to {fv.out}")
   return 0
 
 

@@ -1,6 +1,10 @@
 """The one-command demo: simulate, prepare, train an MFN, evaluate — a few minutes on a laptop CPU.
 
   python -m cforce.train --config experiments/demo.py --workdir runs/demo
+  python -m cforce.train --config experiments/demo.py:rod --workdir runs/demo-rod   # the rod world
+
+The second simulates the continuous-rod world (cforce.data.rod: PyElastica and Mitsuba 3, `pip install
+-e '.[rod]'`) into data/raw/demo-rod instead, and trains the same network there.
 
 simulates 40 short sequences of the 'small' preset into data/raw/demo, prepares them at 32 px (TV-L1 at
 a quarter of the frame resolution), caches the features of a frozen, narrow ResNet18 (random init, no
@@ -36,9 +40,12 @@ baseline and 0.25–0.37× the median.
 from cforce import configs
 
 
-def get_config():
+def get_config(world: str = 'prb'):
+  """world: 'prb' (cforce.data.sim, the default) or 'rod' (cforce.data.rod), as `demo.py:rod`."""
   c = configs.small('lstm_mfn')
-  c.data.raw_dir = 'data/raw/demo'
-  c.data.dir = 'data/prepared/demo'
+  suffix = '' if world == 'prb' else f'-{world}'
+  c.data.sim_world = world
+  c.data.raw_dir = f'data/raw/demo{suffix}'
+  c.data.dir = f'data/prepared/demo{suffix}'
   c.data.sim_num_sequences = 40
   return c

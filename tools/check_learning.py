@@ -41,7 +41,8 @@ def run_seed(args, overrides, seed: int) -> dict:
   d.sim_seed = seed
   if args.num_sequences:
     d.sim_num_sequences = args.num_sequences
-  tag = f'{d.sim_preset}-seed{seed}-n{d.sim_num_sequences or "default"}'
+  world = d.get('sim_world', 'prb')
+  tag = f'{d.sim_preset}-seed{seed}-n{d.sim_num_sequences or "default"}' + (f'-{world}' if world != 'prb' else '')
   d.raw_dir = os.path.join(args.data_root, 'raw', f'check-{tag}')
   d.dir = os.path.join(args.data_root, 'prepared', f'check-{tag}-s{d.image_size}')
   d.features_dir = ''
@@ -50,7 +51,7 @@ def run_seed(args, overrides, seed: int) -> dict:
   summary = training.train_folds(config, workdir, progress=f'seed {seed}')
   rows = summary['folds']
   keys = [k for k in rows[0] if k not in ('fold', 'wall_s', 'evaluation') and all(k in r for r in rows)]
-  return {'seed': seed, 'tag': tag, 'network': config.model.name, 'level': float(config.interval.level),
+  return {'seed': seed, 'tag': tag, 'world': world, 'network': config.model.name, 'level': float(config.interval.level),
           'calibration': config.interval.calibration, 'folds': rows,
           'mean': {k: float(np.mean([r[k] for r in rows])) for k in keys}}
 

@@ -34,6 +34,7 @@ import json
 import math
 import pathlib
 import shutil
+from typing import Callable
 
 import numpy as np
 
@@ -272,7 +273,9 @@ def sequence_rigs(num_sequences: int, seed: int, rig: str = "nominal", randomize
 
 
 def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "small",
-                     progress: bool = True, rig: str = "nominal", randomize: bool = False) -> dict:
+                     progress: bool = True, rig: str = "nominal", randomize: bool = False,
+                     sequence: Callable[[np.random.Generator, int], SimulatedSequence] | None = None,
+                     world: str = "prb") -> dict:
   """Simulates a dataset of recordings into `out` and writes `out/stats.json`.
 
   Args:
@@ -284,6 +287,10 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
     progress: show a progress bar over sequences.
     rig: a named rig of cforce.data.sim.rig.NAMED for every sequence.
     randomize: draw a rig per sequence instead (`sequence_rigs`).
+    sequence: another world's `simulate_sequence(rng, num_frames)` (cforce.data.worlds) instead of
+      this one's; the seed's per-sequence generators and lengths are the same. `rig` must then be
+      'nominal' (the world draws its own rigs).
+    world: the world's name, recorded in stats.json.
 
   Returns:
     The statistics dict written to stats.json (Table-I statistics over frame-synchronised forces,
@@ -299,17 +306,21 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
     raise ValueError("num_sequences must be at least 1")
   out = pathlib.Path(out)
   out.mkdir(parents=True, exist_ok=True)
-  rigs = sequence_rigs(n, seed, rig, randomize)
+  if sequence is not None and rig != "nominal":
+    raise ValueError(f"the {world} world draws its own rigs; the named rig {rig!r} is cforce.data.sim's")
+  rigs = sequence_rigs(n, seed, rig, randomize and sequence is None)
   root, *children = np.random.SeedSequence(seed).spawn(n + 1)
   lengths = p.lengths(np.random.default_rng(root), n)
   iterator = range(n)
   if progress:
     import tqdm
-    iterator = tqdm.tqdm(iterator, desc=f"simulating ({preset})", unit="seq")
+    iterator = tqdm.tqdm(iterator, desc=f"simulating ({world}, {preset})", unit="seq")
   forces = []
   names = [f"seq_{k:04d}" for k in range(n)]
   for k in iterator:
-    sim = simulate_sequence(np.random.default_rng(children[k]), int(lengths[k]), rig=rigs[k])
+    rng = np.random.default_rng(children[k])
+    sim = (simulate_sequence(rng, int(lengths[k]), rig=rigs[k]) if sequence is None
+           else sequence(rng, int(lengths[k])))
     recording.write_recording(out / names[k], **sim.as_kwargs())
     # Recording.force without re-reading the frames: the log as written (7 decimals), interpolated.
     log = np.round(np.asarray(sim.force_log, np.float64), 7)
@@ -323,5 +334,7 @@ def simulate_dataset(out, num_sequences: int | None, seed: int, preset: str = "s
   stats = {**force_stats(allf), "num_frames": int(allf.shape[0]), "num_sequences": n,
            "preset": preset, "seed": int(seed), "table_i": TABLE_I,
            "rig": rig_lib.RANDOMIZED if randomize else rig}
+  if world != "prb":
+    stats["world"] = world
   atomic_write_text(out / "stats.json", json.dumps(stats, indent=2, sort_keys=True) + "\n")
   return stats
