@@ -473,8 +473,10 @@ FRESH_BEGIN = '<!-- fresh seeds: written by tools/check_learning.py -->'
 FRESH_END = '<!-- /fresh seeds -->'
 INTERVAL_PROBE_BEGIN = '<!-- interval probe: written by tools/probe_interval.py -->'
 INTERVAL_PROBE_END = '<!-- /interval probe -->'
+WORLDS_BEGIN = '<!-- worlds: written by tools/worlds.py -->'
+WORLDS_END = '<!-- /worlds -->'
 MARKED_SECTIONS = ((FRESH_BEGIN, FRESH_END), (INTERVAL_PROBE_BEGIN, INTERVAL_PROBE_END),
-                   (ROBUSTNESS_BEGIN, ROBUSTNESS_END))
+                   (ROBUSTNESS_BEGIN, ROBUSTNESS_END), (WORLDS_BEGIN, WORLDS_END))
 
 
 def read_section(page: pathlib.Path, begin: str, end: str) -> str:

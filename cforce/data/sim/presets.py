@@ -34,7 +34,7 @@ class Preset:
   """A dataset size.
 
   Attributes:
-    name: 'paper' or 'small'.
+    name: 'paper', 'small' or 'tiny'.
     num_sequences: default number of sequences.
     min_frames, max_frames: sequence length range.
   """
@@ -67,6 +67,7 @@ class Preset:
 PRESETS = {
     "paper": Preset("paper", PAPER_SEQUENCES, *PAPER_LENGTHS),
     "small": Preset("small", 8, 20, 40),
+    "tiny": Preset("tiny", 2, 4, 6),  # for tests: a whole dataset in seconds
 }
 
 
