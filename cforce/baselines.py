@@ -62,10 +62,13 @@ def geometric_features(shape: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
   return np.concatenate([moments.shape_moments(shape).astype(np.float64), angle[:, None]], axis=1)
 
 
-def sequence_design(example: Mapping[str, np.ndarray], links: bool = False) -> np.ndarray:
+def sequence_design(example: Mapping[str, np.ndarray], links: bool = False, angle_fill_deg: float = 0.0) -> np.ndarray:
   """The ridge model's (T, 49) design matrix of one prepared sequence (keys 'shape', 'angle'); with
-  `links` the links reading (key 'links', (T, L)) follows the geometric features, (T, 7 (7 + L))."""
-  x = geometric_features(example['shape'], example['angle'])
+  `links` the links reading (key 'links', (T, L)) follows the geometric features, (T, 7 (7 + L)).
+  A tip angle that was not read (NaN) enters as `angle_fill_deg` (the training frames' mean), as it
+  enters the networks."""
+  angle = np.asarray(example['angle'], np.float64)
+  x = geometric_features(example['shape'], np.where(np.isfinite(angle), angle, angle_fill_deg))
   if links:
     x = np.concatenate([x, np.asarray(example['links'], np.float64)], axis=1)
   return history.causal_history(x)
@@ -223,10 +226,11 @@ class Baselines:
   Build with `Baselines.fit(train_examples)`; `predict(example)` gives both predictions of a sequence.
   """
 
-  def __init__(self, median: np.ndarray, ridge, ridge_links=None):
+  def __init__(self, median: np.ndarray, ridge, ridge_links=None, angle_fill_deg: float = 0.0):
     self.median = median
     self.ridge = ridge
     self.ridge_links = ridge_links
+    self.angle_fill_deg = angle_fill_deg
 
   @classmethod
   def fit(cls, examples: Sequence[Mapping[str, np.ndarray]]) -> 'Baselines':
@@ -235,18 +239,22 @@ class Baselines:
       raise ValueError('no training sequences to fit the baselines on')
     median = np.median(np.concatenate([np.asarray(e['force'], np.float64) for e in examples]), axis=0)
     targets = [e['force'] for e in examples]
+    angles = np.concatenate([np.asarray(e['angle'], np.float64) for e in examples])
+    fill = float(np.mean(angles[np.isfinite(angles)])) if np.isfinite(angles).any() else 0.0
     ridge_links = None
     if all('links' in e for e in examples):
-      ridge_links = fit_ridge([sequence_design(e, links=True) for e in examples], targets)
-    return cls(median, fit_ridge([sequence_design(e) for e in examples], targets), ridge_links)
+      ridge_links = fit_ridge([sequence_design(e, links=True, angle_fill_deg=fill) for e in examples], targets)
+    return cls(median, fit_ridge([sequence_design(e, angle_fill_deg=fill) for e in examples], targets), ridge_links,
+               fill)
 
   def predict(self, example: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """{'median': (T, 2), 'ridge': (T, 2)[, 'ridge_links': (T, 2)]} float64 force, N, of one sequence."""
     t = len(example['force']) if 'force' in example else len(example['angle'])
     out = {'median': np.broadcast_to(self.median, (t, 2)).copy(),
-           'ridge': self.ridge.predict(sequence_design(example))}
+           'ridge': self.ridge.predict(sequence_design(example, angle_fill_deg=self.angle_fill_deg))}
     if self.ridge_links is not None and 'links' in example:
-      out['ridge_links'] = self.ridge_links.predict(sequence_design(example, links=True))
+      out['ridge_links'] = self.ridge_links.predict(sequence_design(example, links=True,
+                                                                   angle_fill_deg=self.angle_fill_deg))
     return out
 
   @property

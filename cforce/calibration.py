@@ -286,6 +286,7 @@ def ood_features(example: Mapping[str, np.ndarray]) -> np.ndarray:
 
 def _ood_model(x: np.ndarray) -> dict[str, np.ndarray]:
   from sklearn import covariance  # pylint: disable=g-import-not-at-top
+  x = x[np.isfinite(x).all(1)]  # frames whose tip angle was not read (NaN) stay out of the fit
   scale = x.std(0)
   scale[scale == 0] = 1.0
   lw = covariance.LedoitWolf().fit(x / scale)
@@ -321,8 +322,12 @@ def held_out_scores(features: Sequence[np.ndarray], groups: Sequence[Sequence[in
 
 
 def ood_score(model: Mapping[str, Any], features: np.ndarray) -> np.ndarray:
-  """(T, D) features -> (T,) float64 Mahalanobis distance / √D to the training frames (~1: typical)."""
+  """(T, D) features (NaN where not read) -> (T,) float64 Mahalanobis distance / √D to the training
+  frames (~1: typical)."""
   z = (np.asarray(features, np.float64) - np.asarray(model['mean'])) / np.asarray(model['scale'])
+  # A feature not read (the tip angle, NaN) sits at the training mean: the score is that of the rest
+  # (the stream flags such a frame 'tip_not_found' on its own).
+  z = np.where(np.isfinite(z), z, 0.0)
   d2 = np.einsum('td,de,te->t', z, np.asarray(model['precision']), z)
   return np.sqrt(np.maximum(d2, 0.0) / z.shape[1])
 

@@ -343,7 +343,10 @@ def linear_start(data: Data, config, stats: Mapping[str, np.ndarray] | None, *, 
                                     moments=bool(m.use_moments))
     cols = ([np.asarray(item['geometry'], np.float64)] if geometry else []) + (
         [np.deg2rad(np.asarray(item['angle'], np.float64))[:, None]] if m.use_angle else [])
-    h = history.causal_history(np.concatenate(cols, axis=1))
+    signals = np.concatenate(cols, axis=1)
+    if m.use_angle:  # an angle not read enters at the mean, as in the estimator (its 'value' block)
+      signals[:, -1] = np.where(np.isfinite(signals[:, -1]), signals[:, -1], stats['history_mean'][signals.shape[1] - 1])
+    h = history.causal_history(signals)
     x.append((h - stats['history_mean']) / stats['history_std'])
     y.append((np.asarray(item['force'], np.float64) - stats['force_mean']) / stats['force_std'])
   kernel0, bias0, alphas = 0.0, 0.0, baselines.ALPHAS

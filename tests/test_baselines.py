@@ -91,3 +91,25 @@ def test_cross_validated_mae_finds_a_linear_force_and_not_noise():
   noise = [rng.normal(scale=0.1, size=(30, 2)) for _ in xs]
   assert baselines.cross_validated_mae(xs, linear, 4) < 0.002
   assert baselines.cross_validated_mae(xs, noise, 4) > 0.06   # |N(0, 0.1)| has a mean of 0.08
+
+
+def test_a_tip_angle_not_read_enters_at_the_training_mean():
+  """Frames whose tip angle was not read (NaN) get finite baseline estimates: the angle enters at the
+  training frames' mean, so a sequence with a failed frame predicts as if that frame read the mean."""
+  rng = np.random.default_rng(5)
+  examples = []
+  for _ in range(6):
+    t = 12
+    angle = rng.uniform(-30, 30, t).astype(np.float32)
+    examples.append({'shape': _images(rng, t), 'angle': angle, 'force': rng.normal(0, 0.05, (t, 2)).astype(np.float32)})
+  fitted = baselines.Baselines.fit(examples)
+  mean = float(np.mean(np.concatenate([e['angle'] for e in examples]).astype(np.float64)))
+  assert abs(fitted.angle_fill_deg - mean) < 1e-9
+  probe = dict(examples[0])
+  probe['angle'] = probe['angle'].copy()
+  probe['angle'][3] = np.nan
+  filled = dict(examples[0])
+  filled['angle'] = np.where(np.isnan(probe['angle']), mean, probe['angle'])
+  got = fitted.predict(probe)
+  assert np.isfinite(got['ridge']).all()
+  np.testing.assert_allclose(got['ridge'], fitted.predict(filled)['ridge'], rtol=1e-6, atol=1e-9)

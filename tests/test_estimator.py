@@ -325,3 +325,41 @@ def test_the_flow_stream_has_its_own_backbone_fields():
   cfg.backbone.variant_flow, cfg.backbone.depth_flow = '', 35
   with pytest.raises(ConfigError, match='model.backbone.depth_flow'):
     estimator.build(cfg)
+
+
+@pytest.mark.parametrize('history_on', [False, True])
+def test_unread_angle_is_imputed_and_validity_optional(history_on):
+  """A NaN tip angle (the electrode not found) enters at the training mean: finite forces, the same as
+  feeding that mean; model.use_angle_valid adds one input column, the validity, which then matters."""
+  cfg = _tiny_config('lstm_shape', frozen=True)
+  cfg.use_geometry = cfg.geometry_history = history_on
+  net = estimator.build(cfg)
+  inputs = _inputs(cfg, frozen=True)
+  if history_on:
+    inputs['geometry'] = np.random.default_rng(4).normal(size=(B, T, 6)).astype(np.float32)
+  variables = _variables(net, inputs, seed=1)
+  stats = dict(variables['stats'])
+  if history_on:
+    mean_rad = 0.3
+    hm = np.array(stats['history_mean'], np.float32)
+    hm[6] = mean_rad  # the angle's 'value' entry (after the 6 moments)
+    stats['history_mean'] = hm
+  else:
+    mean_rad = 0.3
+    stats['angle_mean'] = np.float32(mean_rad)
+  variables = {**variables, 'stats': stats}
+  run = _jit(lambda v, x: net.apply(v, x, jnp.asarray(MASK)))
+  lost = {**inputs, 'angle': inputs['angle'].copy()}
+  lost['angle'][0, 1] = np.nan
+  imputed = {**inputs, 'angle': inputs['angle'].copy()}
+  imputed['angle'][0, 1] = math.degrees(mean_rad)
+  force = np.asarray(run(variables, lost))
+  assert np.isfinite(force).all()
+  np.testing.assert_allclose(force, np.asarray(run(variables, imputed)), atol=1e-5)
+  cfg.use_angle_valid = True
+  with_valid = estimator.build(cfg)
+  v2 = _variables(with_valid, inputs, seed=1)
+  assert with_valid.angle_valid_input and not net.angle_valid_input
+  run2 = _jit(lambda v, x: with_valid.apply(v, x, jnp.asarray(MASK)))
+  f_lost, f_imputed = np.asarray(run2(v2, lost)), np.asarray(run2(v2, imputed))
+  assert np.isfinite(f_lost).all() and np.abs(f_lost - f_imputed)[MASK].max() > 1e-6

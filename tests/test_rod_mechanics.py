@@ -63,13 +63,17 @@ def test_logged_force_is_minus_the_phantoms_push_in_the_phantom_frame():
   np.testing.assert_allclose(rod.state[[m._FX, m._FZ]], [-on_rod @ t_hat, -on_rod @ n_hat],
                              rtol=1e-12, atol=1e-15)
   assert n_hat[1] > 0 and t_hat[0] > 0  # out of the tissue, towards increasing x
-  # Withdrawing the catheter (its base moves to +x) drags the tissue under the tip to +x.
-  rod = _press(0.0, 3.0, mu_s=0.8)
-  fx0 = rod.state[m._FX]
-  rod.p[m._SAMP], rod.p[m._SW], rod.p[m._SPH] = 1.0e-3, 2 * math.pi * 0.5, math.pi / 2
-  rod.advance(0.0, 0.5)  # s = a·(cos ωt − 1): 1 mm back into the sheath after 0.5 s
-  assert rod.state[m._SLIDE] < -0.9e-3
-  assert rod.state[m._FX] > fx0 + 0.01 and rod.state[m._FX] > 0.0
+  # Withdrawing the catheter (its base moves to +x) drags the tissue under the tip to +x; inserting
+  # it drags the tissue to −x.
+  for sign in (1.0, -1.0):
+    rod = _press(0.0, 3.0, mu_s=0.8)
+    fx0 = rod.state[m._FX]
+    # s = ∓a·(1 − cos ωt): 2 mm back into (out of) the sheath after 1 s.
+    rod.p[m._SAMP], rod.p[m._SW], rod.p[m._SPH] = sign * 1.0e-3, 2 * math.pi * 0.5, math.pi / 2
+    rod.advance(0.0, 1.0)
+    assert rod.state[m._SLIDE] == pytest.approx(-sign * 2e-3, abs=0.2e-3)
+    # The tip slides: friction at its kinetic limit μ_k·|Fz| = 0.72·|Fz|, in the drag direction.
+    assert sign * rod.state[m._FX] > 0.6 * abs(rod.state[m._FZ]) > 0.0, (sign, fx0, rod.state)
 
 
 def _sequence(seed: int, duration_s: float = 1.5):

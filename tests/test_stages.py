@@ -105,3 +105,22 @@ def test_pipeline_errors_are_one_line():
     prep.make_params(image_size=S, stage_params={"other": {}})
   with pytest.raises(ValueError, match="registered already"):
     stages.register(stages.REGISTRY["vibe"])
+
+
+def test_tip_stage_reports_a_lost_electrode_as_nan():
+  """A frame without the electrode reads NaN with angle_valid False, not the last value nor 0; the
+  width is measured once from the first frame against the plate."""
+  from cforce.data import sim  # pylint: disable=g-import-not-at-top
+  seq = sim.simulate_sequence(np.random.default_rng(21), 3)
+  ctx = stages.Context(params={'tip_angle': {}}, first_frame=seq.frames[0], meta=seq.meta,
+                       background=seq.background, name='toy')
+  stage = stages.REGISTRY['tip_angle']
+  state = stage.init(ctx)
+  assert abs(state['opts']['electrode_width_mm'] - 2.0) < 0.15
+  outs = []
+  for frame in (seq.frames[0], seq.background, seq.frames[1]):
+    state, out = stage.step(state, {'frame': frame})
+    outs.append(out)
+  assert [bool(o['angle_valid']) for o in outs] == [True, False, True]
+  assert np.isnan(outs[1]['angle']) and np.isfinite(outs[0]['angle']) and np.isfinite(outs[2]['angle'])
+  assert abs(outs[0]['angle'] - seq.truth['tip_angle_deg'][0]) < 1.0

@@ -75,7 +75,7 @@ def test_pipeline_on_drawn_electrodes():
   sizes = tip_angle.sizes_px(MM_PER_PX)
   for theta in [0.0, 30.0, 45.0, 60.0, 89.0, -15.0, -45.0, -75.0]:
     frame = drawn_frame(theta, rng)
-    res = tip_angle.tip_angle(frame, phi, MM_PER_PX)
+    res = tip_angle.tip_angle(frame, phi, MM_PER_PX, method='paper')
     assert bool(res.valid)
     # The kept pixels are exactly the thresholded electrode: its 8-connected component of gray > 0.6.
     labels = skimage.measure.label(frame @ np.array([0.299, 0.587, 0.114]) > 0.6 * 255, connectivity=2)
@@ -86,11 +86,16 @@ def test_pipeline_on_drawn_electrodes():
     # Within the rasterisation error of a 44 x 22 px antialiased bar.
     assert abs(float(tip_angle.fold_deg(res.axis_deg - theta))) < 1.5, theta
     assert abs(float(tip_angle.fold_deg(res.angle_deg - res.axis_deg + phi))) < 1e-4
+    # The measured reading (no plate: the frame's own split, the width given) finds the same bar.
+    ours = tip_angle.tip_angle(frame, phi, MM_PER_PX, electrode_width_mm=2.0)
+    assert bool(ours.valid) and abs(float(tip_angle.fold_deg(ours.axis_deg - theta))) < 1.5, theta
 
 
 def test_no_electrode_is_flagged():
-  res = tip_angle.tip_angle(drawn_frame(20.0, np.random.default_rng(2), tip=False), -20.0, MM_PER_PX)
-  assert not bool(res.valid) and float(res.angle_deg) == 0.0
+  for method in tip_angle.METHODS:
+    res = tip_angle.tip_angle(drawn_frame(20.0, np.random.default_rng(2), tip=False), -20.0, MM_PER_PX,
+                              method=method, electrode_width_mm=2.0)
+    assert not bool(res.valid) and np.isnan(float(res.angle_deg)) and np.isnan(float(res.axis_deg)), method
 
 
 def test_structuring_element_sizes():
@@ -111,8 +116,8 @@ def simulated():
 def test_tip_angle_matches_the_simulator(simulated):
   errors = {'coverage': [], 'binary': []}
   for seq in simulated:
-    for name, ramp in [('coverage', tip_angle.EDGE_RAMP), ('binary', None)]:
-      res = tip_angle.tip_angles(seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px'], edge_ramp=ramp)
+    for name, opts in [('coverage', dict(background=seq.background)), ('binary', dict(method='paper', edge_ramp=None))]:
+      res = tip_angle.tip_angles(seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px'], **opts)
       assert np.asarray(res.valid).all()
       errors[name].append(np.abs(np.asarray(tip_angle.fold_deg(res.angle_deg - seq.truth['tip_angle_deg']))))
       # The kept component is the simulator's tip electrode.
@@ -123,7 +128,7 @@ def test_tip_angle_matches_the_simulator(simulated):
     print(f'tip angle ({name} moments): {100 * (e <= 1).mean():.1f} % within 1 deg, median error '
           f'{np.median(e):.3f} deg, max {e.max():.2f} deg')
   coverage, binary = np.concatenate(errors['coverage']), np.concatenate(errors['binary'])
-  # The default, coverage weights against the local scene level: seen 0.03 deg median, 0.21 max.
+  # The default, the measured reading's coverage weights against the local scene level.
   assert (coverage <= 0.3).mean() >= 0.99 and np.median(coverage) < 0.06
   # The paper's binary region, at its raster floor (seen 0.23 deg median, 93 % within 1.5 deg).
   assert (binary <= 1.5).mean() >= 0.9 and np.median(binary) > 3 * np.median(coverage)
@@ -146,3 +151,58 @@ def test_local_background_is_the_ring_mean_nearby():
   want = np.where(count > 0.5, total / np.maximum(count, 1.0), 120.0)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
   assert (got[:5, :5] == 120.0).all() and (count > 0.5).sum() > 500
+
+
+def _err(res, seq):
+  return np.abs(np.asarray(tip_angle.fold_deg(np.asarray(res.angle_deg) - seq.truth['tip_angle_deg'])))
+
+
+def test_bright_scene_reads_or_flags(simulated):
+  """A scene brighter than the paper's fixed level (0.6 * 255), in the frames and the plate alike (a
+  lit phantom and backdrop): each frame reads within 1 deg or is flagged, never a constant or 0."""
+  seq = simulated[0]
+  cath = seq.truth['mask']
+  lift = lambda img: np.clip(172.0 + 0.3 * (img.astype(np.float32) - 120.0), 0, 255)  # scene -> ~165..185
+  frames = np.where(cath[..., None], seq.frames, lift(seq.frames)).astype(np.uint8)
+  plate = lift(seq.background).astype(np.uint8)
+  g = frames @ np.array([0.299, 0.587, 0.114])
+  assert (((g > 170) & ~cath).sum((1, 2)) > 100_000).all()
+  phi, s = seq.meta['tissue_angle_deg'], seq.meta['mm_per_px']
+  old = tip_angle.tip_angles(frames, phi, s, method='paper')
+  assert (~np.asarray(old.valid) | (_err(old, seq) > 1.0)).all()  # the fixed level fails here
+  res = tip_angle.tip_angles(frames, phi, s, plate)
+  valid = np.asarray(res.valid)
+  e = _err(res, seq)
+  assert valid.mean() >= 0.8
+  assert (e[valid] < 1.0).all(), e
+  assert np.isnan(np.asarray(res.angle_deg)[~valid]).all()
+
+
+def test_hidden_electrode_is_flagged(simulated):
+  """The electrode painted over with the plate (hidden behind something the colour of the scene), or
+  not in view at all (the empty scene): NaN and valid False."""
+  seq = simulated[1]
+  phi, s = seq.meta['tissue_angle_deg'], seq.meta['mm_per_px']
+  width = tip_angle.measure_width_px(seq.frames[0], seq.background) * s
+  hide = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                   for m in seq.truth['electrode_mask'][:6]])
+  frames = np.where(hide[..., None], seq.background, seq.frames[:6])
+  res = tip_angle.tip_angles(np.concatenate([frames, seq.background[None]]), phi, s, seq.background,
+                             electrode_width_mm=width)
+  assert not np.asarray(res.valid).any()
+  assert np.isnan(np.asarray(res.angle_deg)).all() and np.isnan(np.asarray(res.axis_deg)).all()
+  # The same frames unpainted read.
+  assert np.asarray(tip_angle.tip_angles(seq.frames[:6], phi, s, seq.background).valid).all()
+
+
+def test_width_measured_and_metadata_checked(simulated):
+  """The tube's width against the plate is the simulated catheter's 2 mm; metadata that contradicts
+  it is not used."""
+  seq = simulated[0]
+  s = seq.meta['mm_per_px']
+  w = tip_angle.measure_width_px(seq.frames[0], seq.background)
+  assert abs(w * s - 2.0) < 0.15
+  assert tip_angle.electrode_width({'diameter_mm': 2.1}, s, w) == (2.1, 'diameter_mm')
+  assert tip_angle.electrode_width({'electrode_width_mm': 7.0}, s, w)[1] == 'measured'
+  assert tip_angle.measure_width_px(seq.frames[0], None) is None
+  assert tip_angle.electrode_width({}, s, None)[1] == 'nominal'

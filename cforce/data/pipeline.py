@@ -139,7 +139,11 @@ def make_split(examples: Sequence[Mapping], data_cfg, seed: int) -> Split:
 def _mean_std(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """Per-column mean and std of (N, D) float64; a column constant over N gets std 1 (it is then only
   centred: dividing by ~0 would blow up the smallest deviation on unseen frames)."""
-  mean, std = x.mean(0), x.std(0)
+  if np.isnan(x).any():  # a tip angle not read (NaN): the statistics of the frames that were
+    mean, std = np.nanmean(x, 0), np.nanstd(x, 0)
+    mean, std = np.nan_to_num(mean), np.nan_to_num(std)
+  else:
+    mean, std = x.mean(0), x.std(0)
   floor = 1e-6 * np.maximum(np.abs(mean), 1.0)
   return mean, np.where(std > floor, std, 1.0)
 
@@ -179,8 +183,9 @@ def input_statistics(items: Sequence[Mapping[str, np.ndarray]], indices: Sequenc
   if history_of:
     from cforce.preprocess import history  # pylint: disable=g-import-not-at-top
 
-    def signals(item):
-      cols = [np.deg2rad(np.asarray(item['angle'], np.float64))[:, None] if k == 'angle'
+    def signals(item):  # an angle not read enters at the mean, as in the estimator
+      cols = [np.nan_to_num(np.deg2rad(np.asarray(item['angle'], np.float64)), nan=float(out['angle_mean']))[:, None]
+              if k == 'angle'
               else np.asarray(item[k], np.float64) for k in history_of]
       return np.concatenate(cols, axis=1)
 

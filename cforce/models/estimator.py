@@ -149,6 +149,9 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
   cfg.shape_dense = row.get('shape_dense', 2048)
   cfg.flow_dense = row.get('flow_dense', 1024)
   cfg.use_angle = 'shape' in row['modalities']
+  # the tip reading's validity (1, or 0 where the electrode was not found and the angle is imputed)
+  # as one more geometric input beside the angle
+  cfg.use_angle_valid = False
   cfg.use_geometry = False  # the shape moments (cforce.preprocess.moments) beside the angle
   cfg.use_links = False  # the joints' bending and the tissue angle (cforce.preprocess.links) after the moments
   cfg.use_moments = True  # False: the geometric inputs are the links reading alone, without the moments
@@ -292,8 +295,13 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
          "'ridge' needs model.geometry_skip and model.geometry_history")
   for field, on in (('geometry_history', geometry_history), ('geometry_skip', geometry_skip)):
     _check(not on or use_angle or use_geometry, field, 'needs geometric inputs (use_angle or use_geometry)')
+  angle_valid = bool(model_cfg.get('use_angle_valid', False))
+  _check(not angle_valid or use_angle, 'use_angle_valid', 'the reading\'s validity joins the tip angle: needs '
+         'model.use_angle')
+  _check(not angle_valid or model_cfg.geometry_skip_init != 'ridge', 'use_angle_valid',
+         "the ridge start of the linear path (geometry_skip_init 'ridge') fits the history without it")
   n_geometric = ((int(use_angle) + geometry_width(model_cfg) * int(use_geometry)) *
-                 (len(history.NAMES) if geometry_history else 1))
+                 (len(history.NAMES) if geometry_history else 1)) + int(angle_valid)
   frozen = bool(model_cfg.backbone.frozen)
   streams = []
   for m in modalities:
@@ -315,7 +323,7 @@ def build(model_cfg: ml_collections.ConfigDict, streaming: bool = False) -> Esti
       train_batch_norm=bool(model_cfg.backbone.train_batch_norm),
       temporal_options=flax.core.FrozenDict(options),
       fusion_options=flax.core.FrozenDict(fusion_options), geometry_history=geometry_history,
-      geometry_skip=geometry_skip, streaming=bool(streaming))
+      geometry_skip=geometry_skip, angle_valid_input=angle_valid, streaming=bool(streaming))
 
 
 class Estimator(nn.Module):
@@ -331,6 +339,7 @@ class Estimator(nn.Module):
   fusion_options: Mapping[str, Any] = flax.core.FrozenDict()  # the fusion's sub-config (model.<fusion>)
   geometry_history: bool = False
   geometry_skip: bool = False
+  angle_valid_input: bool = False  # model.use_angle_valid
   streaming: bool = False
 
   def _geometric(self, spec: StreamSpec, angle: Array | None, geometry: Array | None) -> Array | None:
@@ -338,27 +347,39 @@ class Estimator(nn.Module):
     their causal history (`geometry_history`); None for a stream without them."""
     if not (spec.use_angle or spec.use_geometry):
       return None
+    valid = None
+    if spec.use_angle:
+      # A frame whose tip electrode was not found carries NaN: it enters at the training split's mean
+      # (0 after standardisation), and with `angle_valid_input` its validity beside it.
+      valid = jnp.isfinite(angle)
+      angle = angle * (math.pi / 180.0)
+    extra = [valid.astype(jnp.float32)[..., None]] if self.angle_valid_input and valid is not None else []
     if not self.geometry_history:
       parts = []
       if spec.use_angle:
-        parts.append(self._standardized('angle', angle * (math.pi / 180.0), shape=())[..., None])
+        mean, std = self._statistics('angle', ())
+        parts.append(jnp.where(valid, (angle - mean) / std, 0.0)[..., None])
       if spec.use_geometry:
         parts.append(self._standardized('geometry', geometry))
-      return jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
+      return jnp.concatenate([p.astype(jnp.float32) for p in parts + extra], axis=-1)
     signals = []  # the order of cforce.baselines.geometric_features: moments, then angle
     if spec.use_geometry:
       signals.append(geometry.astype(jnp.float32))
     if spec.use_angle:
-      signals.append((angle * (math.pi / 180.0)).astype(jnp.float32)[..., None])
+      signals.append(angle.astype(jnp.float32)[..., None])
     signals = jnp.concatenate(signals, axis=-1)
+    width = signals.shape[-1]
+    mean, std = self._statistics('history', (len(history.NAMES) * width,))
+    if spec.use_angle:  # the angle is the last signal; its 'value' block's mean is the angle's mean
+      signals = signals.at[..., -1].set(jnp.where(valid, signals[..., -1], mean[width - 1]))
     if not self.streaming:
-      return self._standardized('history', history.causal_history(signals, jnp))
+      return jnp.concatenate([(history.causal_history(signals, jnp) - mean) / std] + extra, axis=-1)
     # One step at a time (T = 1): the history's state (first frame, last frames, extremes) is carried.
     held = self.variable('carry', 'history', lambda: history.initial_state(*signals.shape[::2]))
     state, h = history.step(held.value, signals[:, 0])
     if not self.is_initializing():
       held.value = state
-    return self._standardized('history', h[:, None])
+    return jnp.concatenate([(h[:, None] - mean) / std] + extra, axis=-1)
 
   def _encode(self, spec: StreamSpec, x: Array, geometric: Array | None, train: bool) -> Array:
     """One modality's frames (B, T, H, W, C) or cached features (B, T, F) -> (B, T, dense [+ G])."""

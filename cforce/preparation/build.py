@@ -145,7 +145,11 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
     with np.load(entries[p.name], allow_pickle=False) as z:  # reads only the members asked for
       lengths[p.name] = int(z["length"])
       angle_missing[p.name] = int(z[cache_lib.STAT_PREFIX + "angle_missing"])
-  # A recording without the tip electrode in any frame would train on an angle of 0° throughout.
+  for p in rec_dirs:  # the tip reading's failures enter the model imputed: say where they are many
+    if lengths[p.name] and angle_missing[p.name] > TIP_FAIL_REPORT * lengths[p.name]:
+      print(f"cforce: {p.name}: tip angle not read on {angle_missing[p.name] / lengths[p.name]:.1%} of its frames",
+            file=sys.stderr)
+  # A recording without the tip electrode in any frame has no angle at all.
   blind = [p for p in rec_dirs if angle_missing[p.name] >= lengths[p.name]]
   if blind and skip_bad and len(blind) < len(rec_dirs):
     for p in blind:
@@ -190,6 +194,7 @@ def _build(raw_dir: pathlib.Path, out_dir: pathlib.Path, params: Mapping[str, An
 
 
 _GROUPS = ('vibe', 'tvl1', 'tip_angle', 'shape')
+TIP_FAIL_REPORT = 0.05  # fraction of a recording's frames without a tip reading that prepare reports
 
 
 def prepare_like(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, params: Mapping[str, Any],

@@ -198,6 +198,39 @@ def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
   return unpack_bits(best, mask.shape[-1])
 
 
+def best_marked_component(marker: jax.Array, mask: jax.Array,
+                          score: Callable[[jax.Array], jax.Array]) -> tuple[jax.Array, jax.Array]:
+  """The 8-connected component of `mask` holding a `marker` pixel with the highest `score`.
+
+  As `largest_marked_component`, one marked component at a time, but each is judged by
+  `score(component)` ((H, W) bool -> float32 scalar) instead of its area, so a caller can pass over
+  large components that are not what it looks for. Ties go to the component met first.
+
+  Returns:
+    ((H, W) bool, the best component, all False when no marked component scores above -inf;
+     float32 scalar, its score, -inf when none).
+  """
+  mask = jnp.asarray(mask, bool)
+  width = mask.shape[-1]
+  mask_p = pack_bits(mask)
+  marker_p = pack_bits(jnp.asarray(marker, bool)) & mask_p
+
+  def body(carry):
+    remaining, best, best_score = carry
+    flat = remaining.reshape(-1)
+    first = jnp.argmax(flat != 0)
+    word = flat[first]
+    seed = jnp.zeros_like(flat).at[first].set(word & (~word + jnp.uint32(1))).reshape(mask_p.shape)
+    component = _reconstruct_packed(seed, mask_p, 1)
+    s = jnp.asarray(score(unpack_bits(component, width)), jnp.float32)
+    better = s > best_score
+    return (remaining & ~component, jnp.where(better, component, best), jnp.where(better, s, best_score))
+
+  _, best, best_score = jax.lax.while_loop(lambda c: jnp.any(c[0] != 0), body,
+                                           (marker_p, jnp.zeros_like(mask_p), jnp.float32(-jnp.inf)))
+  return unpack_bits(best, width), best_score
+
+
 def border(shape: tuple[int, int]) -> jax.Array:
   """(H, W) bool mask of the image's outermost rows and columns."""
   b = jnp.zeros(shape, bool)

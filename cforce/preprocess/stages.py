@@ -11,9 +11,9 @@ A `Stage` is a pure pair with explicit state, as a live estimator needs it:
 Outputs named in the stage's `features` are written to the prepared dataset (one array per frame,
 stacked over the sequence; their `FeatureSpec` gives shape and dtype) and handed to the network; the
 others (a mask, an electrode's pose) only feed later stages. A stage may add `finish(stacked) ->
-stacked`, which runs offline only, on the whole sequence's stacked outputs (the tip angle fills the
-frames before the electrode is first found with its first reading, a look-ahead a live stream
-cannot make).
+stacked`, which runs offline only, on the whole sequence's stacked outputs (the links fill the
+frames before an entry is first read with its first reading, a look-ahead a live stream cannot
+make). The tip angle is NaN where its electrode is not found, offline and live alike.
 
 Stages are registered by name (`register`); a pipeline is an ordered tuple of names (`DEFAULT`:
 vibe, shape, tip_angle, links, flow; `PAPER`, the paper's, lacks the links), recorded in the dataset's parameters (`params['stages']`). Each
@@ -31,6 +31,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import math
+import sys
 import zlib
 from typing import Any, Callable, Mapping, Sequence
 
@@ -228,26 +229,31 @@ def _shape_step(state, inputs):
 
 
 def _tip_init(ctx: Context):
-  return {'tissue': float(ctx.meta['tissue_angle_deg']), 'scale': float(ctx.meta['mm_per_px']),
-          'opts': dict(ctx.params['tip_angle']), 'last': None}
+  """The reading's static sizes, once per sequence: the electrode width from params['tip_angle']
+  (`electrode_width_mm`), else the recording's metadata checked against the tube width measured on
+  the first frame against the background plate (`tip_angle.electrode_width`)."""
+  opts = dict(ctx.params['tip_angle'])
+  scale = float(ctx.meta['mm_per_px'])
+  background = None if ctx.background is None else np.asarray(ctx.background)
+  if background is not None and background.shape != ctx.first_frame.shape:
+    raise RecordingError('background', f'{background.shape} differs in size from the frames {ctx.first_frame.shape}')
+  if opts.get('electrode_width_mm') is None and opts.get('method', 'measured') == 'measured':
+    measured = tip_angle.measure_width_px(ctx.first_frame, background)
+    opts['electrode_width_mm'], source = tip_angle.electrode_width(ctx.meta, scale, measured)
+    if source == 'nominal':
+      print(f'cforce: {ctx.name}: tip electrode width neither given nor measurable on the first frame; '
+            f'using {tip_angle.ELECTRODE_WIDTH_MM} mm', file=sys.stderr)
+  return {'tissue': float(ctx.meta['tissue_angle_deg']), 'scale': scale, 'opts': opts,
+          'background': None if background is None else jnp.asarray(background)}
 
 
 def _tip_step(state, inputs):
-  res = tip_angle.tip_angle(inputs['frame'], state['tissue'], state['scale'], **state['opts'])
+  """A frame whose electrode is not found reads NaN with angle_valid False (live and offline alike:
+  no held value, no 0); the consumers impute it (cforce.models.estimator)."""
+  res = tip_angle.tip_angle(inputs['frame'], state['tissue'], state['scale'], state['background'], **state['opts'])
   valid = bool(res.valid)
-  last = float(res.angle_deg) if valid else state['last']
-  angle = np.float32(0.0 if last is None else last)  # live: the last angle found, 0 before any
-  return {**state, 'last': last}, {'angle': angle, 'angle_valid': np.bool_(valid), 'tip': res}
-
-
-def _tip_finish(stacked):
-  """Offline, frames before the electrode is first found take its first reading (not 0)."""
-  valid = stacked['angle_valid']
-  angle = stacked['angle']
-  if valid.any():
-    first = int(np.argmax(valid))
-    angle = np.where(np.arange(len(angle)) < first, angle[first], angle).astype(np.float32)
-  return {**stacked, 'angle': angle}
+  angle = np.float32(res.angle_deg) if valid else np.float32(np.nan)
+  return state, {'angle': angle, 'angle_valid': np.bool_(valid), 'tip': res}
 
 
 LINKS_PARAMS = ('windows_mm', 'electrode_length_mm')
@@ -310,7 +316,7 @@ def _flow_step(state, inputs):
 register(Stage('vibe', _vibe_init, _vibe_step, transient=('mask',)))
 register(Stage('shape', _shape_init, _shape_step, needs=('mask',),
                features={'shape': dataset.DEFAULT_FEATURES['shape']}))
-register(Stage('tip_angle', _tip_init, _tip_step, finish=_tip_finish, transient=('angle_valid', 'tip'),
+register(Stage('tip_angle', _tip_init, _tip_step, transient=('angle_valid', 'tip'),
                features={'angle': dataset.DEFAULT_FEATURES['angle']}))
 register(Stage('links', _links_init, _links_step, needs=('tip',), finish=_links_finish, transient=('links_ok',),
                features={'links': FeatureSpec(lambda s: (links.num_features() + 1,), np.float32,

@@ -8,9 +8,9 @@ the camera looks along −z; internally SI, converted at the boundary):
   (the distal `deflect_mm` short of the tip electrode; EI ≈ 140 N·mm²) and the metal tip electrode
   (`tip_mm`, EI ×50: practically rigid). Element lengths are ≈ 1.45 mm in the section and tip and
   ≈ 2 mm in the shaft, with nodes on the part boundaries; a Voronoi joint between two parts takes
-  the series (length-weighted harmonic) bending stiffness. Extension and shear stiffness are those of
-  a braided tube (EA = 3·E_section·A, GA = E_section·A/3 · 27/28) along the whole rod, so only
-  bending differs between the parts. No gravity (the catheter is about neutrally buoyant, and mass
+  the series (length-weighted harmonic) bending stiffness. Extension and shear stiffness are the
+  section's (EA = E_section·A, GA = E_section·A/3 · 27/28) along the whole rod, so only bending
+  differs between the parts (and the step is not set by the stiff tip's extension). No gravity (the catheter is about neutrally buoyant, and mass
   scaling, below, would inflate it).
 * Tendon. The pull-wire runs at offset r parallel to the neutral axis through the section and is
   anchored at the tip electrode's base. Cutting the rod anywhere in the section, the wire pulls on
@@ -33,22 +33,32 @@ the camera looks along −z; internally SI, converted at the boundary):
   (0.3–0.55 s) and is held. Every node outside the sheath is a sphere of the rod's radius (for the
   last node, the tip's rounded cap: a sphere whose centre is one radius behind the tip end) pressed
   into the tissue by a penalty: Hunt–Crossley N = k_n·δ^1.5·(1 + λ·δ̇) ≥ 0. Friction is an
-  elasto-plastic (bristle) Coulomb model per node: the tissue shears with stiffness k_t about an
-  anchor fixed in the phantom until the tangential force reaches μ_s·N (stick), then slides at μ_k·N
-  (slip, μ_k = 0.8–0.95 μ_s) until the motion reverses; the anchors are state, so the force shows
-  hysteresis.
+  elasto-plastic (bristle) Coulomb model per node: the tissue shears with stiffness k_t (and a
+  Kelvin–Voigt damping k_t·1 ms) about an anchor fixed in the phantom until the tangential force
+  reaches μ_s·N (stick), then slides at μ_k·N (slip, μ_k = 0.8–0.95 μ_s) until the motion reverses;
+  the material contact point includes rolling (r·ψ, ψ the element's angle) and the friction's
+  couple r·f_t acts on the elements. The anchors are state, so the force shows hysteresis.
 * Dynamics. PyElastica's Cosserat kernels (internal forces and torques, accelerations, the
   position-Verlet kinematic update with Rodrigues rotations) are driven by one numba loop instead
-  of PyElastica's Python system collection, whose per-step overhead (≈ 80 µs) would forbid the small
-  explicit step: STEP_S = 2e-5 s. The masses are scaled ×MASS_SCALE and the rotary inertias
-  ×ROT_SCALE (quasi-static: inertia only sets the time step), and velocities and spins are damped
-  analytically each step (as PyElastica's AnalyticalLinearDamper: v ← v·exp(−ν·dt)), with ν near
-  critical for the first bending mode.
+  of PyElastica's Python system collection, whose per-step overhead (≈ 80 µs, against ≈ 10 µs for
+  the whole step here) would forbid the small explicit step STEP_S = 10 µs. Quasi-static: the
+  masses are scaled uniformly (×≈ 40 for the nominal catheter) so that the stiffest translational
+  mode sits at ω·dt = CFL, and each element's rotary inertia is raised until its stiffest rotational
+  mode does too (rotary inertia is irrelevant to the statics); velocities and spins are damped
+  analytically each step (as PyElastica's AnalyticalLinearDamper, v ← v·exp(−ν·dt), ν = 100/s, near
+  critical for the first bending mode: a free bend settles in ≈ 0.06 s). The contact's dissipation
+  (Hunt–Crossley and bristle damping) is integrated exactly on the node's relative velocity after
+  the kick, since an explicit one would be unstable on nodes of scaled mass.
 
-Measured on the 2-core development machine (see the tests and the report in docs): about 0.2 s of
-CPU per 0.1 s simulated (one camera frame); numba compiles the loop once per machine (cached on
-disk, ≈ 30 s the first time, < 1 s afterwards). Inertia check: quartering the mass scaling changes
-the frame forces by a few mN (RMS), below the sensor noise (3–4 mN).
+Measured on the 2-core development machine (loaded by other jobs; process CPU time): 0.10–0.13 s
+of CPU per 0.1 s simulated (one camera frame), physics alone. Numba compiles the loop once per
+machine and caches it on disk: ≈ 45 s with an empty cache (PyElastica's own kernels included;
+≈ 15 s when only this module changed), ≈ 0.3 s per process afterwards. Inertia check (the same
+sequence at dt/2 and dt/4, i.e. mass scaling /4 and /16, stage stop time held equal): frictionless,
+the frame forces differ by < 1 mN RMS (inertia negligible); with friction, Fz differs by 4–10 mN
+RMS and Fx by 15–20 mN RMS (of |Fx| ≈ 50 mN RMS), and the difference does not shrink with the mass:
+while the tip slips, the split of the tangential load between stuck and slipping nodes depends on
+the integration (an open issue).
 
 Force convention (what the rig's sensor reports, as in cforce.data.sim.mechanics): the force of the
 catheter ON THE PHANTOM, summed over the contact nodes, in the phantom frame: Z is the surface
@@ -76,7 +86,7 @@ TISSUE_ANGLE_RANGE_DEG = (-37.0, -10.0)
 STEP_S = 1e-5  # explicit step (s); stable with the mass scaling below
 CFL = 1.4  # ω_max·dt the mass scaling aims at (position Verlet is stable below 2)
 AXIAL_FACTOR = 1.0  # EA / (E_section·A): the braid stiffens the tube axially
-DAMPING_PER_S = 60.0  # ν of the analytical damper on node velocities and element spins (1/s)
+DAMPING_PER_S = 100.0  # ν of the analytical damper on node velocities and element spins (1/s)
 BRISTLE_RELAX_S = 1e-3  # tissue shear relaxation time: bristle damping = k_t × this
 SHEATH_STIFFNESS_N_MM = 20.0  # lateral penalty holding the nodes inside the sheath
 SECTION_ELEMENT_MM = 1.45
@@ -238,7 +248,8 @@ class _Rod:
   Args:
     cath: the catheter.
     exit_xy: sheath exit (mm); shaft_angle_deg: sheath axis direction (CCW from +x).
-    mass_scale, rot_scale: factors on the translational masses and the rotary inertias.
+    dt: the step (s); mass_scale: factor on the translational masses (None: the automatic scaling
+      for dt, see the module docstring).
     damping_per_s: ν of the analytical damper.
   """
 
