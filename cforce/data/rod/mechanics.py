@@ -45,8 +45,8 @@ the camera looks along −z; internally SI, converted at the boundary):
   masses are scaled uniformly (×≈ 40 for the nominal catheter) so that the stiffest translational
   mode sits at ω·dt = CFL, and each element's rotary inertia is raised until its stiffest rotational
   mode does too (rotary inertia is irrelevant to the statics); velocities and spins are damped
-  analytically each step (as PyElastica's AnalyticalLinearDamper, v ← v·exp(−ν·dt), ν = 100/s, near
-  critical for the first bending mode: a free bend settles in ≈ 0.06 s). The contact's dissipation
+  analytically each step (as PyElastica's AnalyticalLinearDamper, v ← v·exp(−ν·dt), ν = 60/s, near
+  critical for the first bending mode: a free bend settles within a camera frame). The contact's dissipation
   (Hunt–Crossley and bristle damping) is integrated exactly on the node's relative velocity after
   the kick, since an explicit one would be unstable on nodes of scaled mass.
 
@@ -86,7 +86,7 @@ TISSUE_ANGLE_RANGE_DEG = (-37.0, -10.0)
 STEP_S = 1e-5  # explicit step (s); stable with the mass scaling below
 CFL = 1.4  # ω_max·dt the mass scaling aims at (position Verlet is stable below 2)
 AXIAL_FACTOR = 1.0  # EA / (E_section·A): the braid stiffens the tube axially
-DAMPING_PER_S = 100.0  # ν of the analytical damper on node velocities and element spins (1/s)
+DAMPING_PER_S = 60.0  # ν of the analytical damper on node velocities and element spins (1/s)
 BRISTLE_RELAX_S = 1e-3  # tissue shear relaxation time: bristle damping = k_t × this
 SHEATH_STIFFNESS_N_MM = 20.0  # lateral penalty holding the nodes inside the sheath
 SECTION_ELEMENT_MM = 1.45
