@@ -62,8 +62,16 @@ def _config(args, world: str, **overrides):
 
 
 def _cv(args, world: str, seed: int) -> dict:
+  """check_learning.run_seed's result; a CV whose every fold is in its cv.json is read as it is (the
+  section records what was measured, even by an earlier cforce; rerun in an empty WORK to remeasure)."""
   import check_learning  # pylint: disable=g-import-not-at-top
-  ns = argparse.Namespace(config=args.config, num_sequences=0, folds=args.folds,
+  done = pathlib.Path(args.work) / f'cv-{world}' / f'seed{seed}' / 'cv.json'
+  if done.is_file():
+    rows = json.loads(done.read_text()).get('folds', [])
+    if len(rows) == args.folds:
+      keys = [k for k in rows[0] if k not in ('fold', 'wall_s', 'evaluation') and all(k in r for r in rows)]
+      return {'seed': seed, 'world': world, 'folds': rows, 'mean': {k: float(np.mean([r[k] for r in rows])) for k in keys}}
+  ns = argparse.Namespace(config=args.config, num_sequences=args.sequences[world], folds=args.folds,
                           workdir=str(pathlib.Path(args.work) / f'cv-{world}'), data_root=str(pathlib.Path(args.work) / 'data'))
   return check_learning.run_seed(ns, [*args.overrides, f'--config.data.sim_world={world}'], seed)
 
@@ -71,7 +79,7 @@ def _cv(args, world: str, seed: int) -> dict:
 def _raw_of(args, world: str, seed: int) -> pathlib.Path:
   """The recordings folder of W's CV dataset at S (as check_learning names it)."""
   cfg = _config(args, world)
-  n = cfg.data.sim_num_sequences or 'default'
+  n = args.sequences[world] or cfg.data.sim_num_sequences or 'default'
   suffix = f'-{world}' if world != 'prb' else ''
   return pathlib.Path(args.work) / 'data' / 'raw' / f'check-{cfg.data.sim_preset}-seed{seed}-n{n}{suffix}'
 
@@ -198,7 +206,8 @@ def section(args, results: list[dict]) -> str:
       'position, the tissue angle), fitted on the same training sequences; the noise floor is the '
       'noise-free force against the label.',
       '',
-      f'### From scratch ({args.folds}-fold CV of 40 sequences, every sequence tested once)',
+      f'### From scratch ({args.folds}-fold CV, every sequence tested once; '
+      + ', '.join(f'{w}: {args.sequences[w] or 40} sequences a seed' for w in WORLDS) + ')',
       '',
       head.format('world, seed'), rule,
   ]
@@ -209,7 +218,7 @@ def section(args, results: list[dict]) -> str:
       lines.append(f'| {r["world"]}, {cv["seed"]} | ' + ' | '.join(_cells(row)) + ' |')
   lines += ['', '### Across worlds and adapted',
             '',
-            'CV fold 0\'s network of one world (trained on 30 of its 40 sequences) on the last '
+            'CV fold 0\'s network of one world (trained on three quarters of its sequences) on the last '
             f'{args.num_test} recordings of the other world\'s dataset at the first seed: unadapted (its '
             'baselines and oracle fitted on its own training sequences), fine-tuned on the first K recordings '
             'of the other world (`train.init_from`, linear path refitted, '
@@ -231,7 +240,8 @@ def section(args, results: list[dict]) -> str:
                    f'{g["tip_p95_deg"]:.2f}° | {g["sequences_tip_failing"]} of {g["sequences"]} | '
                    f'{100 * g["links_found"]:.1f} % | {100 * g["links_zero"]:.1f} % |')
   seeds = ','.join(str(s) for s in args.seeds)
-  lines += ['', f'Command: `python tools/worlds.py --seeds {seeds} --folds {args.folds} --shots '
+  lines += ['', f'Command: `python tools/worlds.py --seeds {seeds} --folds {args.folds} --sequences '
+            f'{",".join(f"{w}={n}" for w, n in args.sequences.items())} --shots '
             f'{",".join(map(str, args.shots))} --num_test {args.num_test}'
             + ''.join(f' {o}' for o in args.overrides) + '`.', '']
   return '\n'.join(lines)
@@ -246,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument('--seeds', default='131,132', help='simulator seeds, comma-separated, the same in both worlds')
   p.add_argument('--worlds', default=','.join(WORLDS))
   p.add_argument('--folds', type=int, default=4)
+  p.add_argument('--sequences', default='prb=0,rod=0',
+                 help="sequences per dataset in each world, WORLD=N,...; 0 = the config's (the demo's 40)")
   p.add_argument('--shots', default='2,4,8')
   p.add_argument('--num_test', type=int, default=8)
   p.add_argument('--finetune_steps', type=int, default=300)
@@ -256,8 +268,9 @@ def main(argv: list[str] | None = None) -> int:
   try:
     args.seeds = [int(s) for s in args.seeds.split(',')]
     args.shots = [int(s) for s in args.shots.split(',')]
+    args.sequences = {w: 0 for w in WORLDS} | {k: int(v) for k, v in (kv.split('=') for kv in args.sequences.split(','))}
   except ValueError:
-    raise ConfigError('--seeds, --shots: comma-separated integers') from None
+    raise ConfigError('--seeds, --shots: comma-separated integers; --sequences: WORLD=N,...') from None
   chosen = args.worlds.split(',')
   if any(w not in WORLDS for w in chosen):
     raise ConfigError(f'--worlds: a comma-separated subset of {",".join(WORLDS)}, got {args.worlds!r}')
