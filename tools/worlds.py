@@ -111,35 +111,59 @@ def _evaluate(run: pathlib.Path, data: pathlib.Path) -> dict:
   return _row(json.loads((out / 'metrics.json').read_text()))
 
 
+def _tip_errors(rec, truth, method: str) -> tuple[np.ndarray, object]:
+  """|error| (deg, NaN where not found) of one recording's tip angle read as the 'tip_angle' stage
+  reads it (`method` 'measured', the default, with the recording's plate and width; or 'paper')."""
+  from cforce.preprocess import tip_angle  # pylint: disable=g-import-not-at-top
+  kwargs = {'method': method}
+  if method == 'measured':
+    measured = tip_angle.measure_width_px(rec.frames[0], rec.background)
+    kwargs['electrode_width_mm'] = tip_angle.electrode_width(rec.meta, rec.meta['mm_per_px'], measured)[0]
+  res = tip_angle.tip_angles(rec.frames, rec.meta['tissue_angle_deg'], rec.meta['mm_per_px'],
+                             rec.background if method == 'measured' else None, **kwargs)
+  angle = np.asarray(res.angle_deg, np.float64)
+  valid = np.asarray(res.valid, bool) & np.isfinite(angle)
+  err = np.abs(np.asarray(tip_angle.fold_deg(np.where(valid, angle, 0.0) - truth['tip_angle_deg'])))
+  return np.where(valid, err, np.nan), res
+
+
 def readings(raw: pathlib.Path) -> dict:
-  """How often each reading fails on the recordings under `raw`, against their ground truth:
-  {'tip_failed': share of frames whose tip angle is not found or more than 5° off, 'tip_median_deg':
-  median error where found, 'tip_p95_deg', 'links_found': share of frames where the links reading
-  finds every stretch, 'links_zero': share where it reads exactly zero, 'sequences_tip_failing': how
-  many recordings fail on more than 5 % of their frames}."""
+  """How often each reading fails on the recordings under `raw`, against their ground truth. For the
+  tip angle as cforce reads it ('measured') and as the paper does ('paper'): {'<m>_failed': share of
+  frames not found or more than 5° off, '<m>_median_deg' and '<m>_p95_deg' of the error where found,
+  '<m>_sequences_failing': recordings failing on more than 5 % of their frames}; and for the links
+  reading (cforce.preprocess.links, on the measured tip): 'links_found', the share of frames where it
+  finds every stretch, 'links_zero', where it reads exactly zero."""
   from cforce.data import recording  # pylint: disable=g-import-not-at-top
-  from cforce.preprocess import links, tip_angle  # pylint: disable=g-import-not-at-top
-  errs, found, links_ok, links_zero, failing = [], [], [], [], 0
+  from cforce.preprocess import links  # pylint: disable=g-import-not-at-top
+  errs = {'measured': [], 'paper': []}
+  links_ok, links_zero = [], []
   for path in recording.list_recordings(raw):
     rec = recording.load_recording(path)
     truth = recording.read_truth(path, ('tip_angle_deg',))
-    res = tip_angle.tip_angles(rec.frames, rec.meta['tissue_angle_deg'], rec.meta['mm_per_px'])
-    valid = np.asarray(res.valid, bool) & np.isfinite(np.asarray(res.angle_deg))
-    err = np.abs(np.asarray(tip_angle.fold_deg(np.asarray(res.angle_deg) - truth['tip_angle_deg'])))
-    bad = ~valid | ~(err <= 5.0)
-    failing += int(bad.mean() > 0.05)
-    errs.append(np.where(valid, err, np.nan))
-    found.append(~bad)
-    for t in range(rec.num_frames):
-      values, ok = links.read(rec.frames[t], np.asarray(res.centroid_xy[t], np.float64), float(res.axis_deg[t]),
-                              bool(valid[t]), rec.meta['tissue_angle_deg'], rec.meta['mm_per_px'])
-      links_ok.append(bool(np.all(ok)))
-      links_zero.append(bool(np.all(np.asarray(values)[:-1] == 0)) if len(values) > 1 else bool(np.all(values == 0)))
-  e = np.concatenate(errs)
-  return {'tip_failed': float(1 - np.mean(np.concatenate(found))), 'tip_median_deg': float(np.nanmedian(e)),
-          'tip_p95_deg': float(np.nanpercentile(e, 95)), 'links_found': float(np.mean(links_ok)),
-          'links_zero': float(np.mean(links_zero)), 'sequences_tip_failing': failing,
-          'sequences': len(errs)}
+    for method in errs:
+      err, res = _tip_errors(rec, truth, method)
+      errs[method].append(err)
+      if method != 'measured':
+        continue
+      for t in range(rec.num_frames):
+        ok_tip = bool(np.isfinite(err[t]))
+        values, ok = links.read(rec.frames[t], np.asarray(res.centroid_xy[t], np.float64),
+                                float(np.nan_to_num(res.axis_deg[t])), ok_tip, rec.meta['tissue_angle_deg'],
+                                rec.meta['mm_per_px'])
+        links_ok.append(bool(np.all(ok)))
+        links_zero.append(bool(np.all(np.asarray(values) == 0)))
+  out = {'sequences': len(errs['measured']), 'links_found': float(np.mean(links_ok)),
+         'links_zero': float(np.mean(links_zero))}
+  for method, per_seq in errs.items():
+    e = np.concatenate(per_seq)
+    bad = [np.mean(~(x <= 5.0)) for x in per_seq]
+    found = e[np.isfinite(e)]
+    out.update({f'{method}_failed': float(np.mean(~(e <= 5.0))),
+                f'{method}_median_deg': float(np.median(found)) if found.size else float('nan'),
+                f'{method}_p95_deg': float(np.percentile(found, 95)) if found.size else float('nan'),
+                f'{method}_sequences_failing': int(sum(b > 0.05 for b in bad))})
+  return out
 
 
 def run_world(args, world: str) -> dict:
@@ -231,14 +255,20 @@ def section(args, results: list[dict]) -> str:
       label = {'none': 'unadapted'}.get(key, key.replace('finetune_k', 'fine-tuned on ').replace('scratch_k', 'from scratch on '))
       lines.append(f'| {r["world"]} → {t["to"]}, {label} | ' + ' | '.join(_cells(row)) + ' |')
   lines += ['', '### The readings in each world', '',
-            '| world, seed | tip angle failed (not found or > 5° off) | its median error | 95th percentile | '
-            'recordings failing on > 5 % of frames | links reading finds its stretches | links reads exactly 0 |',
-            '|---|---|---|---|---|---|---|']
+            'The tip angle as the `tip_angle` stage reads it (`measured`: levels and width measured on the '
+            'recording) and as the paper does (`paper`: the fixed 0.6·255 threshold), against the truth: '
+            'the share of frames not found or more than 5° off, the error where found, and the recordings '
+            'failing on more than 5 % of their frames; the links reading on the measured tip.', '',
+            '| world, seed | reading | failed | median error | 95th percentile | recordings failing |',
+            '|---|---|---|---|---|---|']
   for r in results:
     for seed, g in r['readings'].items():
-      lines.append(f'| {r["world"]}, {seed} | {100 * g["tip_failed"]:.1f} % | {g["tip_median_deg"]:.2f}° | '
-                   f'{g["tip_p95_deg"]:.2f}° | {g["sequences_tip_failing"]} of {g["sequences"]} | '
-                   f'{100 * g["links_found"]:.1f} % | {100 * g["links_zero"]:.1f} % |')
+      for m in ('measured', 'paper'):
+        lines.append(f'| {r["world"]}, {seed} | tip angle, {m} | {100 * g[f"{m}_failed"]:.1f} % | '
+                     f'{g[f"{m}_median_deg"]:.2f}° | {g[f"{m}_p95_deg"]:.2f}° | '
+                     f'{g[f"{m}_sequences_failing"]} of {g["sequences"]} |')
+      lines.append(f'| {r["world"]}, {seed} | links | {100 * (1 - g["links_found"]):.1f} % not found, '
+                   f'{100 * g["links_zero"]:.1f} % exactly 0 | | | |')
   seeds = ','.join(str(s) for s in args.seeds)
   lines += ['', f'Command: `python tools/worlds.py --seeds {seeds} --folds {args.folds} --sequences '
             f'{",".join(f"{w}={n}" for w, n in args.sequences.items())} --shots '
