@@ -169,6 +169,28 @@ def reconstruct(marker: jax.Array, mask: jax.Array, steps_per_check: int = 1) ->
   return unpack_bits(_reconstruct_packed(marker_p, mask_p, steps_per_check), mask.shape[-1])
 
 
+def _best_packed(marker_p: jax.Array, mask_p: jax.Array, score) -> tuple[jax.Array, jax.Array]:
+  """The marked component of the packed `mask_p` (`pack_bits`) with the highest `score(packed
+  component) -> float32`, one component at a time from its first marker pixel in raster order; ties
+  go to the component met first. Returns (packed component, all zero when none; its score, -inf)."""
+
+  def body(carry):
+    remaining, best, best_score = carry
+    # The first marker pixel in raster order: the lowest set bit of the first non-zero word.
+    flat = remaining.reshape(-1)
+    first = jnp.argmax(flat != 0)
+    word = flat[first]
+    seed = jnp.zeros_like(flat).at[first].set(word & (~word + jnp.uint32(1))).reshape(mask_p.shape)
+    component = _reconstruct_packed(seed, mask_p, 1)
+    s = jnp.asarray(score(component), jnp.float32)
+    better = s > best_score
+    return (remaining & ~component, jnp.where(better, component, best), jnp.where(better, s, best_score))
+
+  _, best, best_score = jax.lax.while_loop(lambda c: jnp.any(c[0] != 0), body,
+                                           (marker_p & mask_p, jnp.zeros_like(mask_p), jnp.float32(-jnp.inf)))
+  return best, best_score
+
+
 def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
   """The largest 8-connected component of `mask` that holds a `marker` pixel, (H, W) bool.
 
@@ -177,24 +199,8 @@ def largest_marked_component(marker: jax.Array, mask: jax.Array) -> jax.Array:
   of labelling the whole image. Ties go to the component met first. All False if nothing is marked.
   """
   mask = jnp.asarray(mask, bool)
-  mask_p = pack_bits(mask)
-  marker_p = pack_bits(jnp.asarray(marker, bool)) & mask_p
-
-  def body(carry):
-    remaining, best, best_area = carry
-    # The first marker pixel in raster order: the lowest set bit of the first non-zero word.
-    flat = remaining.reshape(-1)
-    first = jnp.argmax(flat != 0)
-    word = flat[first]
-    seed = jnp.zeros_like(flat).at[first].set(word & (~word + jnp.uint32(1))).reshape(mask_p.shape)
-    component = _reconstruct_packed(seed, mask_p, 1)
-    area = jnp.sum(jax.lax.population_count(component), dtype=jnp.int32)
-    better = area > best_area
-    return (remaining & ~component, jnp.where(better, component, best),
-            jnp.where(better, area, best_area))
-
-  _, best, _ = jax.lax.while_loop(lambda c: jnp.any(c[0] != 0), body,
-                                  (marker_p, jnp.zeros_like(mask_p), jnp.int32(0)))
+  best, _ = _best_packed(pack_bits(jnp.asarray(marker, bool)), pack_bits(mask),
+                         lambda c: jnp.sum(jax.lax.population_count(c), dtype=jnp.int32))
   return unpack_bits(best, mask.shape[-1])
 
 
@@ -212,22 +218,8 @@ def best_marked_component(marker: jax.Array, mask: jax.Array,
   """
   mask = jnp.asarray(mask, bool)
   width = mask.shape[-1]
-  mask_p = pack_bits(mask)
-  marker_p = pack_bits(jnp.asarray(marker, bool)) & mask_p
-
-  def body(carry):
-    remaining, best, best_score = carry
-    flat = remaining.reshape(-1)
-    first = jnp.argmax(flat != 0)
-    word = flat[first]
-    seed = jnp.zeros_like(flat).at[first].set(word & (~word + jnp.uint32(1))).reshape(mask_p.shape)
-    component = _reconstruct_packed(seed, mask_p, 1)
-    s = jnp.asarray(score(unpack_bits(component, width)), jnp.float32)
-    better = s > best_score
-    return (remaining & ~component, jnp.where(better, component, best), jnp.where(better, s, best_score))
-
-  _, best, best_score = jax.lax.while_loop(lambda c: jnp.any(c[0] != 0), body,
-                                           (marker_p, jnp.zeros_like(mask_p), jnp.float32(-jnp.inf)))
+  best, best_score = _best_packed(pack_bits(jnp.asarray(marker, bool)), pack_bits(mask),
+                                  lambda c: score(unpack_bits(c, width)))
   return unpack_bits(best, width), best_score
 
 
