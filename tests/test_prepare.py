@@ -27,7 +27,10 @@ TVL1 = {"nscales": 1, "warps": 1, "outerIterations": 1, "innerIterations": 10, "
 # The thin catheter moves ~1.5 px per frame at 160 px, a fraction of a px once averaged into the
 # 32 px crop: a 1 px bound keeps the codes fine enough (1/127.5 px) to see it.
 BOUND = 1.0
-OPTS = dict(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1, progress=False)
+# The synthetic catheter's shaft is lighter than its plate; the measured tip reading takes the tube
+# to be darker than the scene (cforce.preprocess.tip_angle), so these tests read the tip the paper's way.
+OPTS = dict(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1, progress=False,
+            tip_angle_params={"method": "paper"})
 MM_PER_PX = 0.2
 
 
@@ -77,7 +80,8 @@ def prepared(raw, tmp_path_factory):
 def test_round_trip_equals_the_pipeline(raw, prepared):
   got = dataset.read_all(prepared)
   assert [g["name"] for g in got] == ["seq_a", "seq_b"]
-  params = prep.make_params(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1)
+  params = prep.make_params(image_size=S, flow_stack=2, flow_bound=BOUND, tvl1_params=TVL1,
+                            tip_angle_params=OPTS["tip_angle_params"])
   for g in got:
     rec = load_recording(raw / g["name"])
     want, _ = prep.compute_example(rec, params)

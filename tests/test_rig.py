@@ -105,7 +105,7 @@ def test_randomized_rigs_are_drawn_per_sequence_and_reproducible():
 
 def test_the_sim_command_films_a_named_rig(tmp_path, capsys):
   assert sim_cli.main(['--out', str(tmp_path), '--num_sequences', '1', '--rig', 'noise', '--progress=false']) == 0
-  assert '(noise rig)' in capsys.readouterr().out
+  assert '(prb world, noise rig)' in capsys.readouterr().out
   rec = recording.load_recording(tmp_path / 'seq_0000')
   assert rec.meta['rig']['noise_sigma'] == rig_lib.named('noise').noise_sigma
   with pytest.raises(ConfigError, match='drop --rig=noise'):

@@ -130,7 +130,7 @@ def test_electrode_edges_are_linear_in_coverage_and_read_to_a_tenth_of_a_degree(
       a = cath.alpha[..., None]
       img[y0:y1, x0:x1] = a * cath.rgb + (1 - a) * img[y0:y1, x0:x1]
       frame = np.rint(img).astype(np.uint8)
-      tip = tip_angle.tip_angle(frame, 0.0, mm_per_px)
+      tip = tip_angle.tip_angle(frame, 0.0, mm_per_px, method='paper')  # the edges' test, not the reading's
       gray = links.gray_of(frame)
       centroid = np.asarray(tip.centroid_xy, np.float64)
       direction = links.proximal_direction(gray, centroid, float(tip.axis_deg), mm_per_px)
