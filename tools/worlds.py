@@ -178,8 +178,15 @@ def run_world(args, world: str) -> dict:
   seed = args.seeds[0]
   source = work / f'cv-{world}' / f'seed{seed}' / 'fold0'
   other = _other(world)
-  from cforce.data import recording  # pylint: disable=g-import-not-at-top
-  pool = recording.list_recordings(_raw_of(args, other, seed))
+  from cforce.data import dataset, recording  # pylint: disable=g-import-not-at-top
+  # The recordings the other world's CV could prepare: one whose tip reading finds nothing in any
+  # frame is refused by prepare (and named there), and no run can be tested on it.
+  raw = _raw_of(args, other, seed)
+  cfg = _config(args, other)
+  prepared = raw.parent.parent / 'prepared' / f'{raw.name}-s{cfg.data.image_size}'
+  usable = set(dataset.dataset_info(prepared)['recordings'])
+  pool = [p for p in recording.list_recordings(raw) if p.name in usable]
+  out['transfer_pool'] = {'recordings': len(pool), 'of': len(recording.list_recordings(raw))}
   test = _subset(_raw_of(args, other, seed), f'test{args.num_test}', pool[-args.num_test:])
   rows = {'none': _evaluate(source, test)}
   for k in args.shots:
