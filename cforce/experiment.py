@@ -178,6 +178,16 @@ def ensure_dataset(data_cfg: ml_collections.ConfigDict) -> pathlib.Path:
   return out
 
 
+def world_of(raw: pathlib.Path) -> str | None:
+  """The simulated world the first recording under `raw` comes from (meta.json 'source'), or None
+  for a real rig's recordings (or unreadable metadata, reported where the recordings are read)."""
+  try:
+    source = json.loads((recording.list_recordings(raw)[0] / recording.META).read_text()).get('source')
+  except (OSError, ValueError, AttributeError, IndexError):
+    return None
+  return next((w for w, s in worlds.SOURCES.items() if s == source), None)
+
+
 def check_world(raw: pathlib.Path, world: str) -> None:
   """Refuses, in one line, recordings in `raw` that another simulated world made than the config's
   data.sim_world: training on them would measure the wrong world without a word. Recordings of a
@@ -285,6 +295,8 @@ def external_data(config: ml_collections.ConfigDict, raw_dir: str | os.PathLike,
     raise ConfigError(f'{raw}: no recordings there (folders with {recording.META})')
   c = ml_collections.ConfigDict(config.to_dict())
   c.data.raw_dir = str(raw)
+  # Recordings of another world are what a test across worlds is for: their world is theirs.
+  c.data.sim_world = world_of(raw) or c.data.get('sim_world', 'prb')
   c.data.dir = str(pathlib.Path(prepared_dir).absolute() if prepared_dir else
                    raw.parent / f'{raw.name}-prepared-s{c.data.image_size}')
   c.data.features_dir = os.path.join(c.data.dir, 'features')

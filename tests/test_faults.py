@@ -137,9 +137,11 @@ def test_kill_9_during_prepare_then_the_same_command_builds_the_same_dataset(tmp
     write_recording(raw / f'seq_{i}', **_synthetic(5, i))
   tvl1 = {'nscales': 1, 'warps': 1, 'innerIterations': 10, 'medianFiltering': 1}
   tinydata.use_compilation_cache()
-  prepare.prepare(raw, tmp_path / 'straight', image_size=32, tvl1_params=tvl1, progress=False)
+  # test_prepare's synthetic shaft is lighter than its plate: its tip is read the paper's way.
+  prepare.prepare(raw, tmp_path / 'straight', image_size=32, tvl1_params=tvl1, progress=False,
+                  tip_angle_params={'method': 'paper'})
   cmd = [sys.executable, '-m', 'cforce.prepare', '--raw', str(raw), '--image_size', '32',
-         '--noprogress', *[a for k, v in tvl1.items() for a in ('--tvl1', f'{k}={v}')]]
+         '--noprogress', *[a for k, v in tvl1.items() for a in ('--tvl1', f'{k}={v}')], '--tip_angle', 'method=paper']
   out = tmp_path / 'killed'
   # The subprocesses find this process's compilations in the session's cache (conftest).
   proc = subprocess.Popen([*cmd, '--out', str(out)], stdout=subprocess.DEVNULL,

@@ -75,6 +75,7 @@ def test_recordings_of_another_world_are_refused(rod_dataset):
   from cforce import experiment  # pylint: disable=g-import-not-at-top
   out, _ = rod_dataset
   experiment.check_world(out, 'rod')
+  assert experiment.world_of(out) == 'rod'  # evaluating a run of the other world on them takes theirs
   with pytest.raises(ConfigError, match="simulated in the 'rod' world"):
     experiment.check_world(out, 'prb')
   assert json.loads((out / 'stats.json').read_text())['world'] == 'rod'

@@ -32,8 +32,10 @@ def test_vmapped_equals_sequential(tmp_path):
     assert a['best_epoch'] == b['best_epoch']
     np.testing.assert_allclose(a['val_mae'], b['val_mae'], rtol=1e-5)
     np.testing.assert_allclose(a['test_mae'], b['test_mae'], rtol=1e-5)
+    # float32 parameters after two epochs: vmapped and sequential programs fuse differently (a few
+    # 1e-6 apart); the differences between grid points below are a hundred times that.
     for x, y in zip(jax.tree_util.tree_leaves(a['params']), jax.tree_util.tree_leaves(b['params'])):
-      np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+      np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
   # α changes the training: those points' parameters differ.
   diff = max(float(np.abs(x - y).max()) for x, y in zip(jax.tree_util.tree_leaves(vm[0]['params']),
                                                        jax.tree_util.tree_leaves(vm[2]['params'])))
