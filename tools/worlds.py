@@ -175,6 +175,8 @@ def run_world(args, world: str) -> dict:
     if not record.exists():
       atomic_write_text(record, to_json(readings(_raw_of(args, world, seed))) + '\n')
     out['readings'][str(seed)] = json.loads(record.read_text())
+  if args.no_transfer:
+    return out
   seed = args.seeds[0]
   source = work / f'cv-{world}' / f'seed{seed}' / 'fold0'
   other = _other(world)
@@ -257,7 +259,10 @@ def section(args, results: list[dict]) -> str:
             'same K (baselines and oracle fitted on the K).', '',
             head.format('trained on → tested on'), rule]
   for r in results:
-    t = r['transfer']
+    t = r.get('transfer')
+    if t is None:
+      lines.append(f'| {r["world"]} → {_other(r["world"])} | not run (`--no_transfer`) | | | | | | | |')
+      continue
     for key, row in t['rows'].items():
       label = {'none': 'unadapted'}.get(key, key.replace('finetune_k', 'fine-tuned on ').replace('scratch_k', 'from scratch on '))
       lines.append(f'| {r["world"]} → {t["to"]}, {label} | ' + ' | '.join(_cells(row)) + ' |')
@@ -299,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument('--num_test', type=int, default=8)
   p.add_argument('--finetune_steps', type=int, default=300)
   p.add_argument('--finetune_lr', type=float, default=1e-3)
+  p.add_argument('--no_transfer', action='store_true', help='steps 1 and 4 only: CV and the readings')
   p.add_argument('--work', default='runs/worlds')
   p.add_argument('--out', default='', help='write OUT/worlds.json and the section of OUT/results.md')
   args, args.overrides = experiment.parse_tool_args(p, argv[1:])
