@@ -256,7 +256,11 @@ def section(args, results: list[dict]) -> str:
             'baselines and oracle fitted on its own training sequences), fine-tuned on the first K recordings '
             'of the other world (`train.init_from`, linear path refitted, '
             f'{args.finetune_steps} steps at {args.finetune_lr:g}), and the demo trained from scratch on the '
-            'same K (baselines and oracle fitted on the K).', '',
+            'same K (baselines and oracle fitted on the K). Read the oracle column with care here: fitted '
+            'on one world\'s centerlines, a linear map extrapolates wildly on the other\'s (the rod\'s '
+            'centerline begins inside the sheath and bends continuously; the other world\'s is a chain of '
+            'links from the sheath exit), and on 2 or 4 recordings its 105 inputs overfit; it bounds '
+            'nothing in those rows.', '',
             head.format('trained on → tested on'), rule]
   for r in results:
     t = r.get('transfer')
