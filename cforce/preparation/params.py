@@ -15,8 +15,9 @@ from cforce.preprocess import stages as stages_lib
 
 # Bumped whenever the meaning of a prepared example changes, so older caches are not reused.
 # 2: the links stage; the simulator renders the tube by exact coverage. 3: the tip angle's coverage
-# weights against each rim pixel's local scene level.
-FORMAT = 3
+# weights against each rim pixel's local scene level. 4: the tip angle read by levels measured on the
+# recording, NaN where the electrode is not found.
+FORMAT = 4
 
 
 def _check_keys(group: str, given: Mapping[str, Any], fn) -> dict[str, Any]:
