@@ -219,15 +219,17 @@ def bench_tip_angle(args) -> list[Row]:
   seq = simulated_sequence(args)
   frames, phi, scale = seq.frames, seq.meta['tissue_angle_deg'], seq.meta['mm_per_px']
   device_frames = [jax.device_put(f) for f in frames]
+  # As the 'tip_angle' stage reads it: against the recording's background plate.
+  plate = jax.device_put(seq.background)
   start = time.perf_counter()
-  tip_angle.tip_angle(device_frames[0], phi, scale).angle_deg.block_until_ready()
+  tip_angle.tip_angle(device_frames[0], phi, scale, plate).angle_deg.block_until_ready()
   compile_s = time.perf_counter() - start
-  ours = [float(tip_angle.tip_angle(f, phi, scale).angle_deg) for f in device_frames]
+  ours = [float(tip_angle.tip_angle(f, phi, scale, plate).angle_deg) for f in device_frames]
   theirs = [float(tip_angle.fold_deg(_tip_angle_opencv(f, scale) - phi)) for f in frames]
   t_ours, t_theirs = [], []
   for _ in range(args.repeats):
     for f, g in zip(device_frames[:10], frames[:10]):
-      t_ours.append(median_time(lambda: tip_angle.tip_angle(f, phi, scale).angle_deg.block_until_ready(), 1))
+      t_ours.append(median_time(lambda: tip_angle.tip_angle(f, phi, scale, plate).angle_deg.block_until_ready(), 1))
       t_theirs.append(median_time(lambda: _tip_angle_opencv(g, scale), 1))
 
   def score(angles):
